@@ -1,0 +1,43 @@
+"""The ``online3d`` command line: one sub-command per job.
+
+Each sub-command's options are declared here; the work is done by a function of the package
+that the sub-command imports lazily (so ``online3d --help`` stays fast).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="generate SynthRooms scenes in the ScanNet export layout")
+    p.add_argument("--scenes", type=int, default=1, help="number of scenes")
+    p.add_argument("--frames", type=int, default=300, help="frames per scene")
+    p.add_argument("--out", required=True, help="output folder (one sub-folder per scene)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output)")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--preview", action="store_true", help="write a contact-sheet PNG per scene")
+    p.add_argument("--pose-jitter", type=float, default=0.0, help="pose noise, metres / radians")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="online3d", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_synth(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "synth":
+        from online3d.data.synth.generate import run_synth_command
+
+        return run_synth_command(args)
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
