@@ -178,7 +178,9 @@ def validated_pose(T: np.ndarray, where: str = "pose") -> np.ndarray:
             rotation block further than ``ROTATION_REJECT`` from orthonormal.
     """
     if T.shape != (4, 4):
-        raise InvalidFrameError(f"frame {where}: field 'T_wc': expected shape (4, 4), got {T.shape}")
+        raise InvalidFrameError(
+            f"frame {where}: field 'T_wc': expected shape (4, 4), got {T.shape}"
+        )
     T = T.astype(np.float64, copy=True)
     if not np.all(np.isfinite(T)):
         raise InvalidFrameError(
