@@ -1,0 +1,26 @@
+"""Lazy readers of posed RGB-D sequences (ScanNet export / .sens, 7-Scenes, TUM RGB-D) and of
+ScanNet scene ground truth. Every reader yields validated :class:`online3d.data.frame.Frame`
+objects one at a time; see :func:`open_sequence` to pick the reader from the path."""
+
+from online3d.data.readers.common import Reader, ReaderError
+from online3d.data.readers.detect import KNOWN_FORMATS, detect_format, open_sequence
+from online3d.data.readers.scannet import ScanNetExportReader
+from online3d.data.readers.scannet_scene import ScanNetScene, load_scannet_scene
+from online3d.data.readers.sens import SensReader, write_sens
+from online3d.data.readers.sevenscenes import SevenScenesReader
+from online3d.data.readers.tum import TumReader
+
+__all__ = [
+    "KNOWN_FORMATS",
+    "Reader",
+    "ReaderError",
+    "ScanNetExportReader",
+    "ScanNetScene",
+    "SensReader",
+    "SevenScenesReader",
+    "TumReader",
+    "detect_format",
+    "load_scannet_scene",
+    "open_sequence",
+    "write_sens",
+]
