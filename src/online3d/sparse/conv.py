@@ -175,8 +175,6 @@ def _cpu_conv_forward(m: spconv.SparseConvolution, x: SparseConvTensor) -> Spars
     return out_tensor
 
 
-
-
 class SubMConv3d(_CpuConvMixin, spconv.SubMConv3d):
     """Submanifold 3D conv, ``(C_in -> C_out)``, kernel ``k``, optional dilation."""
 

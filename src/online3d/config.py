@@ -1,0 +1,248 @@
+"""Typed experiment configs, saved as plain JSON with a schema version.
+
+An experiment file in ``configs/`` is the JSON form of :class:`ExperimentConfig`; the same
+JSON is written beside every checkpoint, so a saved run loads after code moves (only field
+names matter, not module paths). Unknown keys are errors that name the key and its path;
+missing keys take the dataclass defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from online3d.data.preprocess import PreprocessConfig
+from online3d.models.point.minkunet import MinkUNetConfig
+
+SCHEMA_VERSION = 1
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config file or dict that does not fit the schema."""
+
+
+@dataclass(frozen=True)
+class ImageNetConfig:
+    """Image model: ResNet encoder + UNet decoder (semseg) or FPN (detection)."""
+
+    depth: int = 18
+    width: int = 16
+    out_channels: int = 32
+    decoder_channels: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """Memory-based adapters (paper constants as defaults). Each can be switched off.
+
+    Attributes:
+        point: point memory adapters on the encoder levels in ``point_levels`` (0..3 =
+            strides 2, 4, 8, 16).
+        image: image memory adapters on ``image_levels`` (indices into the encoder list
+            [stem, c2, c3, c4, c5]).
+        to2d: 3D-to-2D adapters feeding the image adapters; image level ``image_levels[i]``
+            reads point level ``to2d_point_levels[i]``.
+    """
+
+    point: bool = True
+    image: bool = True
+    to2d: bool = True
+    point_levels: tuple[int, ...] = (0, 1, 2, 3)
+    image_levels: tuple[int, ...] = (3, 4)
+    to2d_point_levels: tuple[int, ...] = (2, 3)
+    scale: float = 2.5
+    queue_length: int = 50
+    max_voxels: int = 100_000
+    tau: int = 8
+
+
+@dataclass(frozen=True)
+class SegmenterConfig:
+    num_classes: int = 20
+    voxel_size: float = 0.04
+    image: ImageNetConfig | None = field(default_factory=ImageNetConfig)
+    point: MinkUNetConfig = field(default_factory=MinkUNetConfig)
+    adapters: AdapterConfig | None = None
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where frames come from.
+
+    Attributes:
+        train_root / val_root: folders of ScanNet-layout scenes (SynthRooms output or a
+            user's ScanNet export); each sub-folder with a ``pose`` folder is a scene.
+        label_map: ScanNet TSV; default: searched next to the scenes.
+        keyframe_interval: use every k-th frame (ScanNet: 20 in the reference setup).
+        train / test: point sampling in training and evaluation.
+        clip_length / clip_gap: stage-2 clips: ``clip_length`` keyframes, ``clip_gap``
+            keyframes apart.
+        max_scenes: optional cap on the scenes used (quick runs).
+    """
+
+    train_root: str = "data/synth_train"
+    val_root: str = "data/synth_val"
+    label_map: str | None = None
+    keyframe_interval: int = 1
+    train: PreprocessConfig = field(default_factory=lambda: PreprocessConfig(num_points=5000))
+    test: PreprocessConfig = field(default_factory=lambda: PreprocessConfig(num_points=20000))
+    clip_length: int = 8
+    clip_gap: int = 2
+    max_scenes: int | None = None
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (AdamW; OneCycle for semseg stage 1, step decay for stage 2 as the paper).
+
+    Attributes:
+        stage: 1 = single frames (M_SV), 2 = clips with adapters.
+        steps: optimiser steps; batch_size: frames (stage 1) or clips (stage 2) per step.
+        scheduler: "onecycle" or "step" (``milestones`` as fractions of ``steps``).
+        image_pretrain_steps: stage 1 starts by training the image model alone on the 2D
+            labels for this many steps (the paper pre-trains M_I on the task).
+        freeze_image: keep the image model fixed after pre-training (paper: yes).
+        aux_2d_weight: weight of the 2D auxiliary loss while the image model trains.
+        init_from: checkpoint to start from (stage 2: the stage-1 checkpoint).
+    """
+
+    stage: int = 1
+    steps: int = 2000
+    batch_size: int = 4
+    lr: float = 8e-4
+    weight_decay: float = 0.01
+    scheduler: str = "onecycle"
+    milestones: tuple[float, ...] = (2 / 3, 8 / 9)
+    gamma: float = 0.1
+    image_pretrain_steps: int = 0
+    freeze_image: bool = True
+    aux_2d_weight: float = 0.0
+    init_from: str | None = None
+    class_weights: bool = True
+    grad_clip: float = 10.0
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every: int = 200
+    eval_scenes: int | None = None
+    num_threads: int = 2
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "experiment"
+    task: str = "semseg"
+    model: SegmenterConfig = field(default_factory=SegmenterConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    schema_version: int = SCHEMA_VERSION
+
+
+# --------------------------------------------------------------------------- (de)serialise
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass tree as JSON-ready dicts / lists."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(a, value, path)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError("; ".join(errors))
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected an object for {tp.__name__}, got {value!r}")
+        return from_dict(tp, value, path)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)}")
+        return tuple(
+            _convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true/false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported config type {tp}")
+
+
+def from_dict(cls: type[T], data: dict[str, Any], path: str = "") -> T:
+    """Build dataclass ``cls`` from a dict, checking names and types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"{path or cls.__name__}: unknown key(s) {unknown}; known: {sorted(names)}"
+        )
+    kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def load_experiment(path: str | Path) -> ExperimentConfig:
+    """Read an experiment JSON (from ``configs/`` or beside a checkpoint)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError as e:
+        raise ConfigError(f"{p}: config file not found") from e
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: not valid JSON: {e}") from e
+    version = data.get("schema_version", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION:
+        raise ConfigError(
+            f"{p}: schema_version {version} is not supported (this online3d reads {SCHEMA_VERSION})"
+        )
+    try:
+        return from_dict(ExperimentConfig, data)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from e
+
+
+def save_experiment(config: ExperimentConfig, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(to_dict(config), indent=2) + "\n")
+
+
+def replace(obj: T, **changes: Any) -> T:
+    """``dataclasses.replace`` re-exported for config edits."""
+    return dataclasses.replace(obj, **changes)  # type: ignore[type-var]

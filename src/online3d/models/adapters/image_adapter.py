@@ -1,0 +1,137 @@
+"""Image memory-based adapter (channel shift) and the 3D-to-2D adapter (paper 3.3, 3.4).
+
+Image adapter, per adapted image level with C channels (C' = C / 2):
+    y = R1(f) (+ 3D-to-2D features);  cache_t = y[:, :C'/tau];  y[:, :C'/tau] = cache_{t-1}
+    f' = f + R2(BN(conv3x3(ReLU(BN(conv3x3(y))))))
+with R2 zero-initialised (only R2: zeroing every layer would leave them all without gradient).
+
+3D-to-2D adapter: the point memory of a level (state after t-1) is projected into the
+current camera, quantised to the image level's stride, max-pooled per pixel, aggregated by two
+2D submanifold convs and densified (zeros elsewhere); its last layer is zero-initialised.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from online3d.models.adapters.memory import PointMemory
+from online3d.models.point.fusion import project_to_pixels
+from online3d.sparse import SparseConvTensor, SubMConv2d
+
+
+class ImageMemoryAdapter(nn.Module):
+    """Channel-shift adapter for one image level.
+
+    Args:
+        channels: C of the level.
+        tau: shift ratio (paper 8): C' / tau channels are cached and shifted in.
+    """
+
+    def __init__(self, channels: int, tau: int = 8) -> None:
+        super().__init__()
+        inner = max(channels // 2, 1)
+        self.inner = inner
+        self.shift = max(inner // tau, 1)
+        self.r1 = nn.Conv2d(channels, inner, 1, bias=False)
+        self.body = nn.Sequential(
+            nn.Conv2d(inner, inner, 3, padding=1, bias=False),
+            nn.BatchNorm2d(inner),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(inner, inner, 3, padding=1, bias=False),
+            nn.BatchNorm2d(inner),
+        )
+        self.r2 = nn.Conv2d(inner, channels, 1, bias=True)
+        self.zero_init()
+
+    def zero_init(self) -> None:
+        nn.init.zeros_(self.r2.weight)
+        nn.init.zeros_(self.r2.bias)
+
+    def forward(
+        self, x: torch.Tensor, cache: torch.Tensor | None, extra: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Refine one frame's level.
+
+        Args:
+            x: (B, C, h, w) features of frame t.
+            cache: (B, C'/tau, h, w) cached channels of frame t-1, or None (zeros).
+            extra: optional (B, C', h, w) 3D-to-2D features added to R1's output.
+
+        Returns:
+            refined (B, C, h, w) and the new cache (B, C'/tau, h, w).
+        """
+        y = self.r1(x)
+        if extra is not None:
+            y = y + extra
+        new_cache = y[:, : self.shift]
+        if cache is None or cache.shape != new_cache.shape:
+            cache = torch.zeros_like(new_cache)
+        y = torch.cat([cache, y[:, self.shift :]], dim=1)
+        return x + self.r2(self.body(y)), new_cache
+
+
+class MemoryTo2DAdapter(nn.Module):
+    """Projects a point memory level into the current view as dense 2D features.
+
+    Args:
+        point_channels: C_3D of the memory level.
+        out_channels: C' of the image adapter it feeds.
+    """
+
+    def __init__(self, point_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv1 = SubMConv2d(point_channels, out_channels, 3, indice_key="p2d")
+        self.bn1 = nn.BatchNorm1d(out_channels)
+        self.conv2 = SubMConv2d(out_channels, out_channels, 3, indice_key="p2d")
+        self.bn2 = nn.BatchNorm1d(out_channels)
+        self.out_channels = out_channels
+        self.zero_init()
+
+    def zero_init(self) -> None:
+        nn.init.zeros_(self.bn2.weight)
+        nn.init.zeros_(self.bn2.bias)
+
+    def forward(
+        self,
+        memory: PointMemory,
+        voxel_size: float,
+        K: torch.Tensor,
+        T_wc: torch.Tensor,
+        image_stride: int,
+        size: tuple[int, int],
+        batch_size: int,
+    ) -> torch.Tensor | None:
+        """Dense (B, C', h, w) features of the projected memory, or None when it is empty.
+
+        Args:
+            memory: the point memory level (state after t-1).
+            voxel_size: edge of one memory voxel, metres (base voxel x level stride).
+            K: (B, 3, 3) and T_wc: (B, 4, 4) of the current frames.
+            image_stride: the image level's stride; size: its (h, w).
+        """
+        if len(memory) == 0:
+            return None
+        h, w = size
+        b = memory.coords[:, 0]
+        centres = (memory.coords[:, 1:].to(K.dtype) + 0.5) * voxel_size
+        uvz = project_to_pixels(centres, K[b], T_wc[b])
+        px = torch.floor((uvz[:, 0] + 0.5) / image_stride).to(torch.int64)
+        py = torch.floor((uvz[:, 1] + 0.5) / image_stride).to(torch.int64)
+        ok = (uvz[:, 2] > 0.05) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        if not bool(ok.any()):
+            return None
+        feats = memory.features[ok]
+        keys = torch.stack([b[ok], py[ok], px[ok]], dim=1)
+        uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
+        c = feats.shape[1]
+        pooled = feats.new_full((len(uniq), c), float("-inf")).scatter_reduce(
+            0, inv.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
+        )
+        x = SparseConvTensor(pooled, uniq.to(torch.int32).contiguous(), [h, w], batch_size)
+        y1 = self.conv1(x)
+        y1 = y1.replace_feature(self.bn1(y1.features).relu())
+        y = self.bn2(self.conv2(y1).features)
+        dense = y.new_zeros((batch_size, h, w, self.out_channels))
+        dense[uniq[:, 0], uniq[:, 1], uniq[:, 2]] = y
+        return dense.permute(0, 3, 1, 2)
