@@ -146,8 +146,9 @@ class ResNet(nn.Module):
         if len(layers) != 4 or any(n < 1 for n in layers):
             raise ValueError(f"ResNet: layers must be 4 positive block counts, got {layers}")
         if width < 1 or in_channels < 1:
-            raise ValueError(f"ResNet: width and in_channels must be >= 1, got {width}, "
-                             f"{in_channels}")
+            raise ValueError(
+                f"ResNet: width and in_channels must be >= 1, got {width}, {in_channels}"
+            )
         self.in_channels = in_channels
         self.conv1 = nn.Conv2d(in_channels, width, 7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(width)

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from online3d.config import AdapterConfig, ImageNetConfig, SegmenterConfig
 from online3d.models.adapters.image_adapter import ImageMemoryAdapter, MemoryTo2DAdapter
+from online3d.models.adapters.online import OnlineAdapters
 from online3d.models.adapters.point_adapter import PointMemoryAdapter
 from online3d.models.image.heads import Aux2DSegHead
 from online3d.models.image.unet import ResNetUNet, build_resnet_unet
-from online3d.models.perception.segmenter import OnlineAdapters, SemanticSegmenter
+from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.minkunet import MinkUNet
 

@@ -17,60 +17,12 @@ from torch import nn
 
 from online3d.data.preprocess import Batch
 from online3d.geometry.voxel import voxelize_points
-from online3d.models.adapters.image_adapter import ImageMemoryAdapter, MemoryTo2DAdapter
-from online3d.models.adapters.memory import PointMemory
-from online3d.models.adapters.point_adapter import PointMemoryAdapter
+from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.image.resnet import normalize_image
 from online3d.models.image.unet import ResNetUNet
 from online3d.models.point.fusion import ImageFusion, project_to_pixels
 from online3d.models.point.minkunet import MinkUNet
 from online3d.sparse import make_sparse
-
-
-@dataclass
-class StreamState:
-    """Memory of B parallel streams: per adapted level a point memory, per adapted image
-    level the shifted-channel cache, and the step counter ``t``."""
-
-    point_memory: dict[int, PointMemory]
-    image_cache: dict[int, torch.Tensor | None]
-    t: int = 0
-
-    def reset(self) -> None:
-        for m in self.point_memory.values():
-            m.reset()
-        for k in self.image_cache:
-            self.image_cache[k] = None
-        self.t = 0
-
-    def detach_(self) -> None:
-        for m in self.point_memory.values():
-            m.detach_()
-        for k, v in self.image_cache.items():
-            self.image_cache[k] = None if v is None else v.detach()
-
-    def state_dict(self) -> dict:
-        return {
-            "t": self.t,
-            "point_memory": {str(k): m.state_dict() for k, m in self.point_memory.items()},
-            "image_cache": {
-                str(k): None if v is None else v.detach().cpu().clone()
-                for k, v in self.image_cache.items()
-            },
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        if set(state["point_memory"]) != {str(k) for k in self.point_memory}:
-            raise ValueError(
-                f"stream state has memory levels {sorted(state['point_memory'])}, the model "
-                f"{sorted(self.point_memory)}"
-            )
-        for k, m in self.point_memory.items():
-            m.load_state_dict(state["point_memory"][str(k)])
-        for k in self.image_cache:
-            v = state["image_cache"].get(str(k))
-            self.image_cache[k] = None if v is None else v.clone()
-        self.t = int(state["t"])
 
 
 @dataclass
@@ -88,28 +40,6 @@ class SegmenterOutput:
     voxel_of_point: torch.Tensor
     aux_logits: torch.Tensor | None = None
     extras: dict = field(default_factory=dict)
-
-
-class OnlineAdapters(nn.Module):
-    """The adapters of one model, keyed by the level they adapt."""
-
-    def __init__(
-        self,
-        point: dict[int, PointMemoryAdapter],
-        image: dict[int, ImageMemoryAdapter],
-        to2d: dict[int, tuple[int, MemoryTo2DAdapter]],
-    ) -> None:
-        super().__init__()
-        self.point = nn.ModuleDict({str(k): v for k, v in point.items()})
-        self.image = nn.ModuleDict({str(k): v for k, v in image.items()})
-        self.to2d = nn.ModuleDict({str(k): v for k, (_, v) in to2d.items()})
-        self.to2d_source = {k: src for k, (src, _) in to2d.items()}
-
-    def new_state(self) -> StreamState:
-        return StreamState(
-            point_memory={int(k): a.new_memory() for k, a in self.point.items()},
-            image_cache={int(k): None for k in self.image},
-        )
 
 
 class SemanticSegmenter(nn.Module):
@@ -146,6 +76,7 @@ class SemanticSegmenter(nn.Module):
         self.voxel_size = voxel_size
         self.adapters = adapters
         self.aux_head = aux_head
+        self.point_strides = list(point_net.strides[1:])
 
     @property
     def online(self) -> bool:
@@ -162,27 +93,11 @@ class SemanticSegmenter(nn.Module):
         assert self.image_net is not None
         x = normalize_image(batch.images)
         feats = self.image_net.encode(x)
-        ad = self.adapters
-        if ad is not None and state is not None and len(ad.image):
-            feats = list(feats)
-            for key, adapter in ad.image.items():
-                lvl = int(key)
-                extra = None
-                if key in ad.to2d:
-                    src = ad.to2d_source[lvl]
-                    stride = 2 ** (src + 1)
-                    extra = ad.to2d[key](
-                        state.point_memory[src],
-                        self.voxel_size * stride,
-                        batch.K,
-                        batch.T_wc,
-                        self.image_net.encoder_strides[lvl],
-                        tuple(feats[lvl].shape[-2:]),
-                        batch.size,
-                    )
-                feats[lvl], state.image_cache[lvl] = adapter(
-                    feats[lvl], state.image_cache[lvl], extra
-                )
+        if self.adapters is not None and state is not None:
+            feats = self.adapters.adapt_image(
+                feats, state, batch.K, batch.T_wc, self.image_net.encoder_strides,
+                self.voxel_size, self.point_strides,
+            )  # fmt: skip
         return self.image_net.decode(feats), feats
 
     def forward(self, batch: Batch, state: StreamState | None = None) -> SegmenterOutput:
@@ -204,11 +119,8 @@ class SemanticSegmenter(nn.Module):
                 stem, img, self.image_net.out_stride, uvz[:, :2], batch.batch, inverse
             )
         levels = self.point_net.encode(stem)
-        ad = self.adapters
-        if ad is not None and state is not None:
-            for key, adapter in ad.point.items():
-                j = int(key)
-                levels[j] = adapter(levels[j], origin, 2 ** (j + 1), state.point_memory[j], state.t)
+        if self.adapters is not None and state is not None:
+            levels = self.adapters.adapt_points(levels, origin, self.point_strides, state)
         out = self.point_net.decode(stem, levels)
         voxel_logits = self.head(out.features)
         if state is not None:
