@@ -23,10 +23,31 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a model from an experiment config (configs/*.json)")
+    p.add_argument("config", help="experiment JSON")
+    p.add_argument("--out", help="run folder (default runs/<name>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in the run folder")
+    p.add_argument("--overwrite", action="store_true", help="start again in an existing folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a checkpoint on held-out scenes")
+    p.add_argument("checkpoint", help="run folder (or its model.safetensors)")
+    p.add_argument("--data", help="scenes folder (default: the config's val_root)")
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--points", type=int, default=None, help="points per frame")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="online3d", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_synth(sub)
+    _add_train(sub)
+    _add_eval(sub)
     return parser
 
 
@@ -36,6 +57,14 @@ def main(argv: list[str] | None = None) -> int:
         from online3d.data.synth.generate import run_synth_command
 
         return run_synth_command(args)
+    if args.command == "train":
+        from online3d.train.command import run_train_command
+
+        return run_train_command(args)
+    if args.command == "eval":
+        from online3d.eval.evaluate import run_eval_command
+
+        return run_eval_command(args)
     raise AssertionError(args.command)
 
 

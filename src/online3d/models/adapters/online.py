@@ -41,6 +41,19 @@ class StreamState:
         for k, v in self.image_cache.items():
             self.image_cache[k] = None if v is None else v.detach()
 
+    def snapshot(self) -> tuple:
+        """Cheap references to the current state (memories replace, never mutate, tensors)."""
+        mem = {k: (m.coords, m.features, m.timestamps) for k, m in self.point_memory.items()}
+        return self.t, mem, dict(self.image_cache)
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a :meth:`snapshot` (e.g. after a failed step)."""
+        self.t, mem, cache = snap
+        for k, (c, f, ts) in mem.items():
+            m = self.point_memory[k]
+            m.coords, m.features, m.timestamps = c, f, ts
+        self.image_cache = dict(cache)
+
     def state_dict(self) -> dict:
         return {
             "t": self.t,

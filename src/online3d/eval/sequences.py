@@ -1,0 +1,135 @@
+"""Running a segmenter over a sequence and scoring the fused result on its observed points.
+
+Protocol (paper Table 3 after AnyView; DESIGN.md section 4): a room's keyframe stream is
+split into sequences; each sequence is an independent scene: memory reset, predictions fused
+over its frames (2 cm voxels, channel-wise max), scored against the ground truth of the
+points the sequence observed. Each observed 2 cm voxel counts once, with the most frequent
+ground-truth label of its points; unlabelled voxels are ignored.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from online3d.data.frame import Frame
+from online3d.data.preprocess import FrameInput, PreprocessConfig, collate, preprocess_frame
+from online3d.eval.semseg import ConfusionMatrix
+from online3d.models.heads.semantic_fusion import SemanticFusion
+from online3d.models.perception.segmenter import SemanticSegmenter
+from online3d.sparse import coords_to_keys
+
+
+def split_sequences(n: int, mode: str, value: int) -> list[range]:
+    """Split ``n`` keyframes into sequences.
+
+    Args:
+        mode: ``"number"`` (``value`` equal, contiguous sequences) or ``"length"`` (sequences
+            of exactly ``value`` keyframes; a shorter remainder is dropped unless it is the
+            only sequence).
+    """
+    if n <= 0:
+        return []
+    if mode == "number":
+        k = min(value, n)
+        bounds = np.linspace(0, n, k + 1).round().astype(int)
+        return [range(bounds[i], bounds[i + 1]) for i in range(k)]
+    if mode == "length":
+        seqs = [range(s, s + value) for s in range(0, n - value + 1, value)]
+        return seqs or [range(0, n)]
+    raise ValueError(f"split mode must be 'number' or 'length', got {mode!r}")
+
+
+@dataclass
+class SequenceResult:
+    """Fused prediction of one sequence and its ground truth per observed voxel."""
+
+    pred: np.ndarray  # (V,) fused label per observed voxel
+    gt: np.ndarray  # (V,) ground truth per observed voxel (-1 unlabelled)
+    latencies_ms: list[float] = field(default_factory=list)
+
+
+def voxel_ground_truth(
+    points: torch.Tensor, labels: torch.Tensor, voxel_size: float, num_classes: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unique voxels of labelled points and the most frequent label of each.
+
+    Returns:
+        keys (V,) int64 sorted voxel keys, labels (V,) int64 (-1 where no point is labelled).
+    """
+    keys = coords_to_keys(torch.floor(points / voxel_size).to(torch.int64))
+    uk, inv = torch.unique(keys, return_inverse=True)
+    lab = labels.clamp(min=-1)
+    valid = lab >= 0
+    counts = torch.zeros((len(uk), num_classes), dtype=torch.int64)
+    counts.index_put_((inv[valid], lab[valid]), torch.ones(int(valid.sum()), dtype=torch.int64),
+                      accumulate=True)  # fmt: skip
+    gt = counts.argmax(1)
+    gt[counts.sum(1) == 0] = -1
+    return uk, gt
+
+
+@torch.no_grad()
+def run_segmenter_sequence(
+    model: SemanticSegmenter,
+    inputs: Sequence[FrameInput],
+    fusion_voxel: float = 0.02,
+    device: torch.device | str = "cpu",
+    online: bool = True,
+    cached_scores: Sequence[torch.Tensor] | None = None,
+) -> SequenceResult:
+    """Stream ``inputs`` through ``model`` (memory reset at the start) and score the fusion.
+
+    Args:
+        model: in eval mode.
+        inputs: preprocessed frames of the sequence (with labels).
+        online: use the model's memory (False runs it frame by frame without state).
+        cached_scores: per-frame point scores computed before (single-view models give the same
+            per-frame scores in every split, so the benchmark computes them once).
+    """
+    fusion = SemanticFusion(model.num_classes, fusion_voxel)
+    state = model.new_state() if online else None
+    lat: list[float] = []
+    for i, f in enumerate(inputs):
+        if cached_scores is not None:
+            scores = cached_scores[i]
+        else:
+            t0 = time.perf_counter()
+            out = model(collate([f]).to(device), state)
+            scores = out.logits.softmax(1).cpu()
+            lat.append(1000 * (time.perf_counter() - t0))
+        fusion.update(f.points, scores, f.colors)
+    return score_fusion(fusion, inputs, model.num_classes, fusion_voxel, lat)
+
+
+def score_fusion(
+    fusion: SemanticFusion,
+    inputs: Sequence[FrameInput],
+    num_classes: int,
+    fusion_voxel: float,
+    latencies: list[float] | None = None,
+) -> SequenceResult:
+    pts = torch.cat([f.points for f in inputs])
+    labs = torch.cat([f.labels for f in inputs if f.labels is not None])
+    if len(labs) != len(pts):
+        raise ValueError("every frame of an evaluated sequence needs labels")
+    keys, gt = voxel_ground_truth(pts, labs, fusion_voxel, num_classes)
+    pos = torch.searchsorted(fusion.keys, keys).clamp(max=max(len(fusion) - 1, 0))
+    pred = fusion.labels()[pos] if len(fusion) else torch.zeros_like(gt)
+    return SequenceResult(pred.numpy(), gt.numpy(), latencies or [])
+
+
+def preprocess_all(frames: Iterable[Frame], config: PreprocessConfig) -> list[FrameInput]:
+    """Deterministic preprocessing of evaluation frames (the one preprocessing path)."""
+    return [preprocess_frame(f, config, None) for f in frames]
+
+
+def confusion_of(results: Iterable[SequenceResult], num_classes: int) -> ConfusionMatrix:
+    cm = ConfusionMatrix(num_classes, ignore_index=-1)
+    for r in results:
+        cm.update(r.pred, r.gt)
+    return cm

@@ -1,0 +1,29 @@
+"""``online3d train CONFIG``: dispatch an experiment to its task's trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from online3d.config import load_experiment
+
+
+def run_train_command(args: Any) -> int:
+    config = load_experiment(args.config)
+    run_dir = Path(args.out) if args.out else Path("runs") / config.name
+    if run_dir.exists() and any(run_dir.iterdir()) and not args.resume and not args.overwrite:
+        raise SystemExit(
+            f"online3d train: {run_dir} already holds a run; pass --resume to continue it, "
+            "--overwrite to start again, or --out for another folder"
+        )
+    if args.overwrite and not args.resume:
+        for name in ("train_state.pt", "log.jsonl", "class_weights.json"):
+            (run_dir / name).unlink(missing_ok=True)
+    if config.task == "semseg":
+        from online3d.train.semseg import train_semseg
+
+        summary = train_semseg(config, run_dir, resume=args.resume, progress=not args.quiet)
+    else:
+        raise SystemExit(f"online3d train: task {config.task!r} is not supported by this build")
+    print(f"{config.name}: checkpoint in {run_dir} ({summary['phases']})")
+    return 0

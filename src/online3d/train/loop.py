@@ -1,0 +1,153 @@
+"""Generic training loop: optimiser, schedule, logging, atomic checkpoints, exact resume.
+
+The task-specific part is a ``step_loss(step) -> (loss, logs)`` callable; everything random
+that it uses must derive from ``(seed, step)`` so that a resumed run draws the same data as an
+uninterrupted one. The loop owns the torch RNG state and saves it with the checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from online3d.config import ExperimentConfig, TrainConfig
+from online3d.train.checkpoint import load_train_state, save_run
+
+StepLoss = Callable[[int], tuple[torch.Tensor, dict[str, float]]]
+
+
+def make_optimizer(
+    params: list[torch.nn.Parameter], cfg: TrainConfig, total_steps: int
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """AdamW + OneCycle (semseg stage 1, as the paper) or step decay (stage 2 / detection)."""
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.scheduler == "onecycle":
+        sched: torch.optim.lr_scheduler.LRScheduler = torch.optim.lr_scheduler.OneCycleLR(
+            opt, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=0.1
+        )
+    elif cfg.scheduler == "step":
+        milestones = sorted({max(1, int(round(m * total_steps))) for m in cfg.milestones})
+        sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones, gamma=cfg.gamma)
+    elif cfg.scheduler == "constant":
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    else:
+        raise ValueError(
+            f"train.scheduler must be onecycle, step or constant, got {cfg.scheduler!r}"
+        )
+    return opt, sched
+
+
+def run_loop(
+    model: torch.nn.Module,
+    config: ExperimentConfig,
+    run_dir: Path,
+    step_loss: StepLoss,
+    params: list[torch.nn.Parameter],
+    first_step: int = 0,
+    total_steps: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    phase: str = "train",
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Optimise ``params`` for steps ``first_step .. total_steps`` of one phase.
+
+    Args:
+        model: the whole model (saved in checkpoints).
+        config: the experiment (saved beside the weights).
+        run_dir: the run folder.
+        step_loss: returns the loss of step ``s`` (the model is in train mode).
+        params: the trainable parameters of this phase.
+        first_step / total_steps: the phase covers this step range of the run.
+        resume: continue from ``run_dir``'s train state when it belongs to this phase.
+        phase: name stored with the state (a run can have an image pre-training phase).
+        stop_after: stop (with a checkpoint) after this many steps in this call — used to
+            test that an interrupted and resumed run matches an uninterrupted one.
+
+    Returns:
+        summary dict (last loss, steps done, seconds).
+    """
+    cfg = config.train
+    total = cfg.steps if total_steps is None else total_steps
+    opt, sched = make_optimizer(params, cfg, total - first_step)
+    step = first_step
+    phases_done: list[str] = []
+    prev = load_train_state(run_dir) if resume else None
+    if prev is not None:
+        phases_done = list(prev.get("phases_done", []))
+        if phase in phases_done:
+            return {"steps": 0, "skipped": True}
+        if prev.get("phase") == phase:
+            opt.load_state_dict(prev["optimizer"])
+            sched.load_state_dict(prev["scheduler"])
+            torch.set_rng_state(prev["torch_rng"])
+            step = int(prev["step"])
+    log_path = run_dir / "log.jsonl"
+    bar = tqdm(
+        total=total - first_step, initial=step - first_step, desc=f"{config.name}:{phase}",
+        disable=not progress, dynamic_ncols=True, unit="it",
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    done = 0
+    last: dict[str, float] = {}
+
+    def checkpoint(finished: bool) -> None:
+        pd = phases_done + [phase] if finished else phases_done
+        save_run(
+            run_dir,
+            model,
+            config,
+            {
+                "phase": phase,
+                "step": step,
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "phases_done": pd,
+            },
+        )
+
+    model.train()
+    while step < total:
+        loss, logs = step_loss(step)
+        if not torch.isfinite(loss):
+            bar.close()
+            raise FloatingPointError(
+                f"{config.name}: loss is {loss.item()} at step {step}; lower train.lr or check "
+                "the data (the last checkpoint is kept)"
+            )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        step += 1
+        done += 1
+        last = {"loss": float(loss.item()), **logs}
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        bar.set_postfix(loss=f"{last['loss']:.3f}", its=f"{rate:.2f}")
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == total:
+            entry = {
+                "phase": phase, "step": step, "lr": sched.get_last_lr()[0],
+                "it_per_s": rate, **last,
+            }  # fmt: skip
+            with log_path.open("a") as f:
+                f.write(json.dumps(entry) + "\n")
+        if step % cfg.checkpoint_every == 0 and step < total:
+            checkpoint(False)
+        if stop_after is not None and done >= stop_after and step < total:
+            checkpoint(False)
+            bar.close()
+            return {"steps": done, "last": last, "interrupted": True}
+    checkpoint(True)
+    bar.close()
+    secs = time.perf_counter() - t0
+    return {"steps": done, "last": last, "seconds": secs, "it_per_s": done / max(secs, 1e-9)}
