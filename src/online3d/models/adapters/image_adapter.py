@@ -71,6 +71,47 @@ class ImageMemoryAdapter(nn.Module):
         return x + self.r2(self.body(y)), new_cache
 
 
+def project_memory(
+    memory: PointMemory,
+    voxel_size: float,
+    K: torch.Tensor,
+    T_wc: torch.Tensor,
+    image_stride: int,
+    size: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Memory voxel centres projected into the current views, max-pooled per feature pixel.
+
+    Args:
+        memory: point memory (coords (M, 4) = batch + world voxel at edge ``voxel_size``).
+        voxel_size: memory voxel edge, metres.
+        K: (B, 3, 3); T_wc: (B, 4, 4) of the current frames.
+        image_stride: stride of the image level; size: its (h, w).
+
+    Returns:
+        None if nothing projects inside, else ``(sites (S, 3) int64 (b, row, col),
+        features (S, C))`` with the channel-wise max over voxels landing on one site.
+    """
+    if len(memory) == 0:
+        return None
+    h, w = size
+    b = memory.coords[:, 0]
+    centres = (memory.coords[:, 1:].to(K.dtype) + 0.5) * voxel_size
+    uvz = project_to_pixels(centres, K[b], T_wc[b])
+    px = torch.floor((uvz[:, 0] + 0.5) / image_stride).to(torch.int64)
+    py = torch.floor((uvz[:, 1] + 0.5) / image_stride).to(torch.int64)
+    ok = (uvz[:, 2] > 0.05) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    if not bool(ok.any()):
+        return None
+    feats = memory.features[ok]
+    keys = torch.stack([b[ok], py[ok], px[ok]], dim=1)
+    uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
+    c = feats.shape[1]
+    pooled = feats.new_full((len(uniq), c), float("-inf")).scatter_reduce(
+        0, inv.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
+    )
+    return uniq, pooled
+
+
 class MemoryTo2DAdapter(nn.Module):
     """Projects a point memory level into the current view as dense 2D features.
 
@@ -110,24 +151,11 @@ class MemoryTo2DAdapter(nn.Module):
             K: (B, 3, 3) and T_wc: (B, 4, 4) of the current frames.
             image_stride: the image level's stride; size: its (h, w).
         """
-        if len(memory) == 0:
+        projected = project_memory(memory, voxel_size, K, T_wc, image_stride, size)
+        if projected is None:
             return None
+        uniq, pooled = projected
         h, w = size
-        b = memory.coords[:, 0]
-        centres = (memory.coords[:, 1:].to(K.dtype) + 0.5) * voxel_size
-        uvz = project_to_pixels(centres, K[b], T_wc[b])
-        px = torch.floor((uvz[:, 0] + 0.5) / image_stride).to(torch.int64)
-        py = torch.floor((uvz[:, 1] + 0.5) / image_stride).to(torch.int64)
-        ok = (uvz[:, 2] > 0.05) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
-        if not bool(ok.any()):
-            return None
-        feats = memory.features[ok]
-        keys = torch.stack([b[ok], py[ok], px[ok]], dim=1)
-        uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
-        c = feats.shape[1]
-        pooled = feats.new_full((len(uniq), c), float("-inf")).scatter_reduce(
-            0, inv.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
-        )
         x = SparseConvTensor(pooled, uniq.to(torch.int32).contiguous(), [h, w], batch_size)
         y1 = self.conv1(x)
         y1 = y1.replace_feature(self.bn1(y1.features).relu())

@@ -1,0 +1,136 @@
+"""Defining properties of the image, 3D-to-2D and point memory adapters."""
+
+from __future__ import annotations
+
+import torch
+
+from online3d.models.adapters.image_adapter import (
+    ImageMemoryAdapter,
+    MemoryTo2DAdapter,
+    project_memory,
+)
+from online3d.models.adapters.memory import PointMemory
+from online3d.models.adapters.point_adapter import PointMemoryAdapter
+from online3d.models.point.fusion import project_to_pixels, sample_image_features
+from online3d.sparse import make_sparse
+
+
+def test_image_adapter_zero_init_identity_and_r2_gradient():
+    torch.manual_seed(0)
+    ad = ImageMemoryAdapter(16, tau=8)
+    x = torch.randn(2, 16, 5, 7)
+    out, cache = ad(x, None)
+    assert torch.equal(out, x)
+    out.square().sum().backward()
+    assert ad.r2.weight.grad.abs().sum() > 0  # R2 learns from the first step
+    assert ad.r1.weight.grad.abs().sum() == 0  # ...the rest only once R2 is non-zero
+
+
+def test_image_adapter_channel_shift():
+    torch.manual_seed(1)
+    ad = ImageMemoryAdapter(16, tau=8).eval()
+    seen = []
+    ad.body.register_forward_hook(lambda m, inp, out: seen.append(inp[0].detach().clone()))
+    x1, x2 = torch.randn(1, 16, 4, 4), torch.randn(1, 16, 4, 4)
+    _, c1 = ad(x1, None)
+    k = ad.shift
+    assert k == 1 and c1.shape == (1, k, 4, 4)
+    assert torch.allclose(c1, ad.r1(x1)[:, :k])
+    assert torch.equal(seen[0][:, :k], torch.zeros_like(c1))  # t=0: zeros shifted in
+    assert torch.allclose(seen[0][:, k:], ad.r1(x1)[:, k:])
+    _, c2 = ad(x2, c1)
+    assert torch.equal(seen[1][:, :k], c1)  # t=1: the cache of t-1 shifted in
+    assert torch.allclose(seen[1][:, k:], ad.r1(x2)[:, k:])
+    assert torch.allclose(c2, ad.r1(x2)[:, :k])
+
+
+def camera(z: float = 0.0):
+    K = torch.tensor([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    T = torch.eye(4)
+    T[2, 3] = z
+    return K, T
+
+
+def test_project_memory_matches_naive_loop():
+    g = torch.Generator().manual_seed(2)
+    mem = PointMemory(3, max_voxels=10_000)
+    coords = torch.unique(
+        torch.cat([torch.randint(0, 2, (300, 1), generator=g),
+                   torch.randint(-8, 8, (300, 2), generator=g),
+                   torch.randint(5, 30, (300, 1), generator=g)], 1), dim=0)  # fmt: skip
+    mem.merge(coords, torch.randn(len(coords), 3, generator=g), 0)
+    K, T = camera()
+    Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
+    sites, feats = project_memory(mem, 0.1, Ks, Ts, 4, (12, 16))
+    ref: dict = {}
+    for c, f in zip(mem.coords.tolist(), mem.features, strict=True):
+        centre = (torch.tensor(c[1:], dtype=torch.float32) + 0.5) * 0.1
+        u, v, z = project_to_pixels(centre[None], K, T)[0].tolist()
+        col, row = int((u + 0.5) // 4), int((v + 0.5) // 4)
+        if z > 0.05 and 0 <= col < 16 and 0 <= row < 12:
+            key = (c[0], row, col)
+            ref[key] = torch.maximum(ref[key], f) if key in ref else f
+    got = {tuple(s): f for s, f in zip(sites.tolist(), feats, strict=True)}
+    assert got.keys() == ref.keys() and len(got) > 10
+    for k in ref:
+        assert torch.allclose(got[k], ref[k])
+
+
+def test_to2d_adapter_is_zero_at_init_and_local_when_trained():
+    mem = PointMemory(4, max_voxels=100)
+    mem.merge(torch.tensor([[0, 0, 0, 20]]), torch.ones(1, 4), 0)  # on the optical axis
+    K, T = camera()
+    ad = MemoryTo2DAdapter(4, 6).eval()
+    out = ad(mem, 0.1, K[None], T[None], 4, (12, 16), 1)
+    assert out.shape == (1, 6, 12, 16) and out.abs().max() == 0
+    torch.nn.init.ones_(ad.bn2.weight)
+    torch.nn.init.ones_(ad.bn2.bias)
+    out = ad(mem, 0.1, K[None], T[None], 4, (12, 16), 1)
+    nz = torch.nonzero(out.abs().sum(1)[0])
+    u, v, _ = project_to_pixels(torch.tensor([[0.05, 0.05, 2.05]]), K, T)[0].tolist()
+    assert nz.tolist() == [[int((v + 0.5) // 4), int((u + 0.5) // 4)]]
+
+
+def test_point_adapter_zero_init_and_memory_update():
+    torch.manual_seed(3)
+    ad = PointMemoryAdapter(8, max_voxels=1000).eval()
+    mem = ad.new_memory()
+    g = torch.Generator().manual_seed(4)
+    wv = torch.unique(torch.randint(-5, 5, (80, 3), generator=g), dim=0)
+    f = torch.randn(len(wv), 8, generator=g)
+    x, origin = make_sparse(f, wv)
+    y = ad(x, origin, 2, mem, 0)
+    assert torch.equal(y.features, f)
+    assert len(mem) == len(wv)
+    # a trained block reads the memory: changing an old voxel changes the output
+    torch.nn.init.ones_(ad.block.merge_bn.weight)
+    y1 = ad(x, origin, 2, mem, 1)
+    mem.features = mem.features.clone()
+    mem.features[0] += 10.0
+    mem2 = ad.new_memory()
+    mem2.load_state_dict(mem.state_dict())
+    y2 = ad(x, origin, 2, mem2, 2)
+    assert not torch.allclose(y1.features, y2.features)
+
+
+def test_fusion_point_receives_its_pixel_feature():
+    torch.manual_seed(5)
+    fmap = torch.randn(2, 4, 6, 8)
+    K, T = camera()
+    # points that project exactly onto pixel centres (u, v) at stride 1 and stride 2
+    pix = torch.tensor([[3.0, 2.0], [7.0, 5.0], [0.0, 0.0]])
+    z = 2.0
+    pts = torch.stack([(pix[:, 0] - K[0, 2]) * z / K[0, 0], (pix[:, 1] - K[1, 2]) * z / K[1, 1],
+                       torch.full((3,), z)], 1)  # fmt: skip
+    uv = project_to_pixels(pts, K, T)[:, :2]
+    assert torch.allclose(uv, pix, atol=1e-4)
+    batch = torch.tensor([0, 1, 1])
+    s1 = sample_image_features(fmap, uv, batch, stride=1)
+    for i, (u, v) in enumerate(pix.long().tolist()):
+        assert torch.allclose(s1[i], fmap[batch[i], :, v, u], atol=1e-5)
+    # stride 2: feature cell (row 1, col 1) covers pixels 2..3; its centre is pixel 2.5
+    fmap2 = torch.randn(1, 4, 3, 4)
+    centre = torch.tensor([[2.5, 2.5], [6.5, 4.5]])
+    s2 = sample_image_features(fmap2, centre, torch.zeros(2, dtype=torch.long), stride=2)
+    assert torch.allclose(s2[0], fmap2[0, :, 1, 1], atol=1e-5)
+    assert torch.allclose(s2[1], fmap2[0, :, 2, 3], atol=1e-5)
