@@ -1,0 +1,75 @@
+"""Experiment configs load from JSON strictly; checkpoints are atomic and load after moves."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from online3d.config import ConfigError, ExperimentConfig, from_dict, load_experiment, to_dict
+from online3d.models.perception.build import build_segmenter
+from online3d.train.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    load_config,
+    load_weights,
+    resolve_run,
+    save_run,
+)
+
+CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_shipped_configs_round_trip(path):
+    cfg = load_experiment(path)
+    assert cfg.name == path.stem
+    assert from_dict(ExperimentConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
+
+
+def test_config_errors_name_the_key():
+    data = to_dict(ExperimentConfig())
+    data["train"]["stepz"] = 3
+    with pytest.raises(ConfigError, match=r"train: unknown key\(s\) \['stepz'\]"):
+        from_dict(ExperimentConfig, data)
+    data = to_dict(ExperimentConfig())
+    data["model"]["voxel_size"] = "big"
+    with pytest.raises(ConfigError, match="model.voxel_size: expected a number"):
+        from_dict(ExperimentConfig, data)
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path):
+    p = tmp_path / "x.bin"
+    atomic_write(p, lambda f: f.write(b"old"))
+
+    def boom(f):
+        f.write(b"partial")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(p, boom)
+    assert p.read_bytes() == b"old"
+    assert [q.name for q in tmp_path.iterdir()] == ["x.bin"]
+
+
+def test_sv_checkpoint_loads_into_online_model_after_move(tmp_path):
+    cfg = load_experiment(CONFIGS[0].parent / "semseg_synth_sv.json")
+    sv = build_segmenter(cfg.model)
+    save_run(tmp_path / "run", sv, cfg)
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.move(str(tmp_path / "run"), moved)
+    assert resolve_run(moved / "model.safetensors") == moved
+    assert load_config(moved) == cfg
+    online_cfg = load_experiment(CONFIGS[0].parent / "semseg_synth_online.json")
+    online = build_segmenter(online_cfg.model)
+    missing = load_weights(online, moved / "model.safetensors", allow_missing_prefix="adapters.")
+    assert missing and all(k.startswith("adapters.") for k in missing)
+    for k, v in sv.state_dict().items():
+        assert torch.equal(online.state_dict()[k], v)
+    with pytest.raises(CheckpointError, match="missing"):
+        load_weights(online, moved / "model.safetensors")
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        resolve_run(tmp_path)
