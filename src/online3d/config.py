@@ -85,6 +85,8 @@ class DataConfig:
         clip_length / clip_gap: stage-2 clips: ``clip_length`` keyframes, ``clip_gap``
             keyframes apart.
         max_scenes: optional cap on the scenes used (quick runs).
+        offline_points / offline_crop: stage 0 (offline model on reconstructed scenes):
+            points per training sample, drawn from a square crop of this side (metres).
     """
 
     train_root: str = "data/synth_train"
@@ -96,6 +98,8 @@ class DataConfig:
     clip_length: int = 8
     clip_gap: int = 2
     max_scenes: int | None = None
+    offline_points: int = 40000
+    offline_crop: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,8 @@ class TrainConfig:
     """Optimisation (AdamW; OneCycle for semseg stage 1, step decay for stage 2 as the paper).
 
     Attributes:
-        stage: 1 = single frames (M_SV), 2 = clips with adapters.
+        stage: 0 = offline model on reconstructed scenes (M_Rec, point-only), 1 = single
+            frames (M_SV), 2 = clips with adapters.
         steps: optimiser steps; batch_size: frames (stage 1) or clips (stage 2) per step.
         scheduler: "onecycle" or "step" (``milestones`` as fractions of ``steps``).
         image_pretrain_steps: stage 1 starts by training the image model alone on the 2D

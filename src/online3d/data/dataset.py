@@ -104,3 +104,24 @@ class ClipIndex:
     def refs(self, i: int) -> list[FrameRef]:
         s, p = self.starts[i]
         return [FrameRef(s, p + k * self.gap) for k in range(self.length)]
+
+
+def load_scene_ground_truth(scene_dir: str | Path, label_map: str | None = None):  # noqa: ANN201
+    """Scene-level ground truth of a SynthRooms or ScanNet scene folder.
+
+    Returns a :class:`~online3d.data.scene.SceneGroundTruth`.
+    """
+    scene_dir = Path(scene_dir)
+    name = scene_dir.name
+    if (scene_dir / f"{name}_scene.ply").is_file():
+        from online3d.data.synth.generate import load_synth_scene
+
+        return load_synth_scene(scene_dir)
+    if (scene_dir / f"{name}_vh_clean_2.labels.ply").is_file():
+        from online3d.data.readers import load_scannet_scene
+
+        return load_scannet_scene(scene_dir, label_map=label_map)
+    raise DatasetError(
+        f"{scene_dir}: no scene ground truth ({name}_scene.ply for SynthRooms or "
+        f"{name}_vh_clean_2.labels.ply for ScanNet)"
+    )

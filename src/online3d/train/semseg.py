@@ -20,8 +20,9 @@ import torch.nn.functional as F
 
 from online3d.config import ExperimentConfig
 from online3d.data.classes import SCANNET20
-from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes
+from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes, load_scene_ground_truth
 from online3d.data.preprocess import Batch, FrameInput, collate
+from online3d.data.scene import SceneGroundTruth
 from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import project_to_pixels, sample_image_features
@@ -58,6 +59,33 @@ def augment(frames: list[FrameInput], rng: np.random.Generator) -> list[FrameInp
             )  # fmt: skip
         )
     return out
+
+
+def scene_crop(
+    scene: SceneGroundTruth, crop: float, num_points: int, rng: np.random.Generator
+) -> FrameInput:
+    """A training sample for the offline model: points of a random square crop of a scene.
+
+    The crop (``crop`` metres a side, full height) is centred on a random scene point; up to
+    ``num_points`` points are drawn from it. Returned as a FrameInput without an image.
+    """
+    pts = scene.points
+    centre = pts[rng.integers(len(pts)), :2]
+    inside = np.flatnonzero((np.abs(pts[:, :2] - centre) <= crop / 2).all(1))
+    if len(inside) > num_points:
+        inside = np.sort(rng.choice(inside, num_points, replace=False))
+    return FrameInput(
+        points=torch.from_numpy(pts[inside].astype(np.float32)),
+        colors=torch.from_numpy(scene.colors[inside].astype(np.float32) / 255.0),
+        pixels=torch.zeros((len(inside), 2)),
+        image=torch.zeros((1, 1, 3), dtype=torch.uint8),
+        K=torch.eye(3),
+        T_wc=torch.eye(4),
+        labels=torch.from_numpy(scene.semantic[inside].astype(np.int64)),
+        instances=torch.from_numpy(scene.instance[inside].astype(np.int64)),
+        index=0,
+        source=scene.name,
+    )
 
 
 def class_weights(frames: SceneFrames, num_classes: int, max_frames: int = 300) -> torch.Tensor:
@@ -120,9 +148,8 @@ def train_semseg(
     torch.manual_seed(tc.seed)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    frames = SceneFrames(
-        list_scenes(dc.train_root, dc.max_scenes), dc.keyframe_interval, dc.label_map
-    )
+    frames_scenes = list_scenes(dc.train_root, dc.max_scenes)
+    frames = SceneFrames(frames_scenes, dc.keyframe_interval, dc.label_map)
     pretrain = tc.stage == 1 and tc.image_pretrain_steps > 0
     model = build_segmenter(config.model, aux_head=pretrain or tc.aux_2d_weight > 0)
     if tc.init_from:
@@ -131,6 +158,10 @@ def train_semseg(
                      allow_missing_prefix="adapters.")  # fmt: skip
     if resume and (run_dir / WEIGHTS_NAME).is_file():
         load_weights(model, run_dir / WEIGHTS_NAME)
+    if tc.stage == 0 and config.model.image is not None:
+        raise ValueError(
+            f"{config.name}: the offline model (stage 0) is point-only: model.image null"
+        )
     if tc.stage == 2 and model.adapters is None:
         raise ValueError(f"{config.name}: stage 2 needs model.adapters in the config")
 
@@ -180,7 +211,21 @@ def train_semseg(
             _freeze(model.image_net)
             _freeze(model.aux_head)
 
-    if tc.stage == 1:
+    if tc.stage == 0:
+        scene_sets = [load_scene_ground_truth(s, dc.label_map) for s in frames_scenes]
+
+        def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+            rng = np.random.default_rng([tc.seed, 4, step])
+            picks = rng.choice(len(scene_sets), tc.batch_size)
+            samples = [scene_crop(scene_sets[int(i)], dc.offline_crop, dc.offline_points, rng)
+                       for i in picks]  # fmt: skip
+            batch = collate(augment(samples, rng))
+            out = model(batch)
+            loss = F.cross_entropy(out.logits, _require_labels(batch), weight=weights,
+                                   ignore_index=-1)  # fmt: skip
+            return loss, {"ce": float(loss.item())}
+
+    elif tc.stage == 1:
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
