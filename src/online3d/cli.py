@@ -42,12 +42,32 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def _add_benchmark(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("benchmark", help="the online benchmark (paper Table 3) on held-out scenes")
+    p.add_argument("--task", choices=["semseg"], default="semseg")
+    p.add_argument("--data", required=True, help="folder of validation scenes")
+    p.add_argument(
+        "--method",
+        action="append",
+        required=True,
+        help="a row: NAME:KIND=RUN_DIR, KIND one of offline, sv, online (repeat)",
+    )
+    p.add_argument("--points", type=int, default=20000, help="points per frame")
+    p.add_argument("--max-scenes", type=int, default=None)
+    p.add_argument("--keyframe-interval", type=int, default=1)
+    p.add_argument("--out", default="benchmarks/results/online_semseg")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="online3d", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_synth(sub)
     _add_train(sub)
     _add_eval(sub)
+    _add_benchmark(sub)
     return parser
 
 
@@ -65,6 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         from online3d.eval.evaluate import run_eval_command
 
         return run_eval_command(args)
+    if args.command == "benchmark":
+        from online3d.eval.benchmark import run_benchmark_command
+
+        return run_benchmark_command(args)
     raise AssertionError(args.command)
 
 

@@ -1,0 +1,185 @@
+"""The online benchmark (paper Table 3): rooms split into 1/5/10 sequences or sequences of
+5/10/15 keyframes; memory reset per sequence; each sequence scored on its own observed points.
+
+Rows are checkpoints: an offline model (point-only, trained on reconstructed scenes, run on
+each sequence's concatenated points), MkNet-SV, MkNet-SV + adapters and ablations.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from online3d.data.classes import SCANNET20
+from online3d.data.dataset import list_scenes
+from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
+from online3d.data.readers import ScanNetExportReader
+from online3d.eval.evaluate import load_segmenter
+from online3d.eval.semseg import ConfusionMatrix
+from online3d.eval.sequences import (
+    preprocess_all,
+    run_segmenter_sequence,
+    score_fusion,
+    split_sequences,
+)
+from online3d.models.heads.semantic_fusion import SemanticFusion
+from online3d.models.perception.segmenter import SemanticSegmenter
+
+SETTINGS: tuple[tuple[str, str, int], ...] = (
+    ("1 seq", "number", 1),
+    ("5 seq", "number", 5),
+    ("10 seq", "number", 10),
+    ("len 5", "length", 5),
+    ("len 10", "length", 10),
+    ("len 15", "length", 15),
+)
+
+
+@dataclass
+class Method:
+    """A benchmark row.
+
+    Attributes:
+        name: row label; run: checkpoint folder; kind: "offline" (concatenated points of the
+            sequence in one pass), "sv" (frame by frame, no memory) or "online".
+    """
+
+    name: str
+    run: str
+    kind: str
+
+
+def _offline_sequence(
+    model: SemanticSegmenter, inputs: list[FrameInput], device: str, fusion_voxel: float
+):
+    """Run a point-only model once on the union of the sequence's points."""
+    pts = torch.cat([f.points for f in inputs])
+    cols = torch.cat([f.colors for f in inputs])
+    joined = FrameInput(
+        pts, cols, torch.zeros((len(pts), 2)), torch.zeros((1, 1, 3), dtype=torch.uint8),
+        torch.eye(3), torch.eye(4), None, None, 0, "sequence",
+    )  # fmt: skip
+    with torch.no_grad():
+        scores = model(collate([joined]).to(device)).logits.softmax(1).cpu()
+    fusion = SemanticFusion(model.num_classes, fusion_voxel)
+    fusion.update(pts, scores, cols)
+    return score_fusion(fusion, inputs, model.num_classes, fusion_voxel)
+
+
+def run_benchmark(
+    methods: list[Method],
+    data_root: str | Path,
+    preprocess: PreprocessConfig,
+    max_scenes: int | None = None,
+    keyframe_interval: int = 1,
+    device: str = "cpu",
+    progress: bool = True,
+    fusion_voxel: float = 0.02,
+) -> dict[str, Any]:
+    """Every method on every setting; returns metrics per (method, setting)."""
+    scenes = list_scenes(data_root, max_scenes)
+    models = {}
+    for m in methods:
+        model, _ = load_segmenter(m.run, device)
+        if m.kind == "online" and not model.online:
+            raise ValueError(f"{m.name}: {m.run} has no adapters but is listed as online")
+        models[m.name] = model
+    num_classes = next(iter(models.values())).num_classes
+    cms = {(m.name, s[0]): ConfusionMatrix(num_classes) for m in methods for s in SETTINGS}
+    t0 = time.perf_counter()
+    total = len(scenes) * len(methods)
+    bar = tqdm(total=total, desc="benchmark", disable=not progress)
+    for scene in scenes:
+        reader = ScanNetExportReader(scene, keyframe_interval=keyframe_interval)
+        inputs = preprocess_all(reader, preprocess)
+        for m in methods:
+            model = models[m.name]
+            cached = None
+            if m.kind == "sv":  # per-frame scores do not depend on the split: compute once
+                with torch.no_grad():
+                    cached = [
+                        model(collate([f]).to(device)).logits.softmax(1).cpu() for f in inputs
+                    ]
+            for label, mode, value in SETTINGS:
+                for seq in split_sequences(len(inputs), mode, value):
+                    part = [inputs[i] for i in seq]
+                    if m.kind == "offline":
+                        res = _offline_sequence(model, part, device, fusion_voxel)
+                    else:
+                        res = run_segmenter_sequence(
+                            model, part, fusion_voxel, device, online=m.kind == "online",
+                            cached_scores=None if cached is None else [cached[i] for i in seq],
+                        )  # fmt: skip
+                    cms[(m.name, label)].update(res.pred, res.gt)
+            bar.update(1)
+    bar.close()
+    names = list(SCANNET20[:num_classes])
+    out: dict[str, Any] = {
+        "task": "semseg",
+        "data": str(data_root),
+        "scenes": [s.name for s in scenes],
+        "num_points": preprocess.num_points,
+        "columns": [s[0] for s in SETTINGS],
+        "methods": [m.__dict__ for m in methods],
+        "seconds": time.perf_counter() - t0,
+        "results": {
+            m.name: {s[0]: cms[(m.name, s[0])].to_dict(names) for s in SETTINGS} for m in methods
+        },
+    }
+    return out
+
+
+def format_benchmark(result: dict[str, Any]) -> str:
+    cols = result["columns"]
+    width = max(len(n) for n in result["results"]) + 2
+    head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
+    lines = [head, "-" * len(head)]
+    for name, per in result["results"].items():
+        cells = [f"{100 * per[c]['miou']:.1f} / {100 * per[c]['macc']:.1f}" for c in cols]
+        lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
+    lines.append("(mIoU / mAcc, %)")
+    return "\n".join(lines)
+
+
+def run_benchmark_command(args: Any) -> int:
+    methods = []
+    for spec in args.method:
+        try:
+            head, run = spec.split("=", 1)
+            name, kind = head.rsplit(":", 1)
+        except ValueError:
+            raise SystemExit(
+                f"--method {spec!r}: expected NAME:KIND=RUN_DIR with KIND offline, sv or online"
+            ) from None
+        if kind not in ("offline", "sv", "online"):
+            raise SystemExit(f"--method {spec!r}: KIND must be offline, sv or online")
+        methods.append(Method(name, run, kind))
+    torch.set_num_threads(args.threads)
+    pre = PreprocessConfig(num_points=args.points)
+    result = run_benchmark(methods, args.data, pre, args.max_scenes, args.keyframe_interval,
+                           args.device, progress=not args.quiet)  # fmt: skip
+    table = format_benchmark(result)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result["table"] = table
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2))
+    from online3d.viz.render import plot_benchmark
+
+    plot_benchmark(
+        {
+            "columns": result["columns"],
+            "rows": {n: [100 * p[c]["miou"] for c in result["columns"]]
+                     for n, p in result["results"].items()},
+            "metric": "mIoU (%)",
+        },
+        out.with_suffix(".png"),
+    )  # fmt: skip
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+    return 0
