@@ -17,7 +17,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from online3d.data.preprocess import PreprocessConfig
+from online3d.models.heads.fcaf3d import FCAF3DHeadConfig
 from online3d.models.point.minkunet import MinkUNetConfig
+from online3d.models.point.sparse_resnet import SparseResNetConfig, sparse_resnet_small_config
 
 SCHEMA_VERSION = 1
 
@@ -73,6 +75,48 @@ class SegmenterConfig:
 
 
 @dataclass(frozen=True)
+class DetectorConfig:
+    """FCAF3D-SV (+ adapters). Defaults: the paper's widths (GPU) at a 4 cm base voxel.
+
+    Attributes:
+        num_classes: object classes (18: SCANNET18).
+        voxel_size: base voxel edge, metres (levels at 2, 4, 8, 16 times this).
+        image: ResNet-FPN (depth, width, out_channels; ``decoder_channels`` unused) or None
+            for a point-only model.
+        backbone: :class:`SparseResNetConfig` (``in_channels`` must be 3: colours).
+        head: :class:`FCAF3DHeadConfig`.
+        adapters: memory-based adapters or None (SV model); see
+            :func:`detector_adapter_config` for the detector's level choice.
+    """
+
+    num_classes: int = 18
+    voxel_size: float = 0.04
+    image: ImageNetConfig | None = field(default_factory=ImageNetConfig)
+    backbone: SparseResNetConfig = field(default_factory=SparseResNetConfig)
+    head: FCAF3DHeadConfig = field(default_factory=FCAF3DHeadConfig)
+    adapters: AdapterConfig | None = None
+
+
+def detector_adapter_config(**changes: object) -> AdapterConfig:
+    """Adapters at the detector's levels: image res3..res5 (2, 3, 4) fed by point levels 1..3."""
+    base = {"image_levels": (2, 3, 4), "to2d_point_levels": (1, 2, 3)}
+    base.update(changes)
+    return AdapterConfig(**base)  # type: ignore[arg-type]
+
+
+def detector_small_config(
+    width: int = 16, prune_k: int = 4000, adapters: AdapterConfig | None = None
+) -> DetectorConfig:
+    """A CPU-sized detector: ResNet-18/width-16 FPN (32 ch), width-``width`` backbone."""
+    return DetectorConfig(
+        image=ImageNetConfig(depth=18, width=16, out_channels=32),
+        backbone=sparse_resnet_small_config(3, width),
+        head=FCAF3DHeadConfig(channels=2 * width, prune_k=prune_k),
+        adapters=adapters,
+    )
+
+
+@dataclass(frozen=True)
 class DataConfig:
     """Where frames come from.
 
@@ -87,6 +131,8 @@ class DataConfig:
         max_scenes: optional cap on the scenes used (quick runs).
         offline_points / offline_crop: stage 0 (offline model on reconstructed scenes):
             points per training sample, drawn from a square crop of this side (metres).
+        min_box_points: detection: an object is "observed" by a frame (and its full GT box a
+            target) when at least this many of the frame's sampled points belong to it.
     """
 
     train_root: str = "data/synth_train"
@@ -100,6 +146,7 @@ class DataConfig:
     max_scenes: int | None = None
     offline_points: int = 40000
     offline_crop: float = 4.0
+    min_box_points: int = 25
 
 
 @dataclass(frozen=True)
@@ -141,9 +188,12 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
+    """One experiment. ``task`` "semseg" uses ``model``; "detection" uses ``detector``."""
+
     name: str = "experiment"
     task: str = "semseg"
     model: SegmenterConfig = field(default_factory=SegmenterConfig)
+    detector: DetectorConfig | None = None
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     schema_version: int = SCHEMA_VERSION

@@ -8,17 +8,19 @@ import time
 import pytest
 import torch
 
-from online3d.config import from_dict, replace, to_dict
+from online3d.config import (
+    DetectorConfig,
+    detector_adapter_config,
+    detector_small_config,
+    from_dict,
+    replace,
+    to_dict,
+)
 from online3d.data.preprocess import Batch
 from online3d.geometry.boxes import box_iou_3d
 from online3d.geometry.voxel import voxelize_points
 from online3d.models.perception.build_detector import build_detector
-from online3d.models.perception.detector import (
-    Detector,
-    DetectorConfig,
-    detector_adapter_config,
-    detector_small_config,
-)
+from online3d.models.perception.detector import Detector
 from online3d.models.point.sparse_resnet import SparseResNet, sparse_resnet_small_config
 from online3d.sparse import make_sparse, world_coords
 

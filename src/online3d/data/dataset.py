@@ -125,3 +125,45 @@ def load_scene_ground_truth(scene_dir: str | Path, label_map: str | None = None)
         f"{scene_dir}: no scene ground truth ({name}_scene.ply for SynthRooms or "
         f"{name}_vh_clean_2.labels.ply for ScanNet)"
     )
+
+
+@dataclass(frozen=True)
+class SceneBoxes:
+    """Axis-aligned GT boxes of a scene keyed by instance id.
+
+    Attributes:
+        boxes: (M, 6) float32 ``(xmin, ymin, zmin, xmax, ymax, zmax)``.
+        classes: (M,) int64 SCANNET18 index; instances: (M,) int64 instance id.
+    """
+
+    boxes: np.ndarray
+    classes: np.ndarray
+    instances: np.ndarray
+
+    def observed(self, instance_ids: np.ndarray, min_points: int = 1) -> SceneBoxes:
+        """The boxes of the instances with at least ``min_points`` entries in ``instance_ids``."""
+        ids, counts = np.unique(np.asarray(instance_ids), return_counts=True)
+        seen = set(ids[(counts >= min_points) & (ids > 0)].tolist())
+        keep = np.array([int(i) in seen for i in self.instances], dtype=bool)
+        return SceneBoxes(self.boxes[keep], self.classes[keep], self.instances[keep])
+
+
+def load_scene_boxes(scene_dir: str | Path, label_map: str | None = None) -> SceneBoxes:
+    """GT boxes of a scene: from the SynthRooms manifest (fast) or the ScanNet annotations."""
+    scene_dir = Path(scene_dir)
+    manifest = scene_dir / f"{scene_dir.name}_manifest.json"
+    if manifest.is_file():
+        import json
+
+        objs = json.loads(manifest.read_text())["objects"]
+        return SceneBoxes(
+            np.array([o["box"] for o in objs], dtype=np.float32).reshape(-1, 6),
+            np.array([o["class18"] for o in objs], dtype=np.int64),
+            np.array([o["instance"] for o in objs], dtype=np.int64),
+        )
+    gt = load_scene_ground_truth(scene_dir, label_map)
+    return SceneBoxes(
+        gt.boxes.astype(np.float32),
+        gt.box_classes.astype(np.int64),
+        gt.box_instances.astype(np.int64),
+    )

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from online3d.config import DetectorConfig
 from online3d.models.heads.fcaf3d import FCAF3DHead
 from online3d.models.image.fpn import build_resnet_fpn
 from online3d.models.perception.build import build_adapters
-from online3d.models.perception.detector import Detector, DetectorConfig
+from online3d.models.perception.detector import Detector
 from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.sparse_resnet import SparseResNet
 

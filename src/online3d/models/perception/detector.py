@@ -16,13 +16,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from online3d.config import AdapterConfig, ImageNetConfig
 from online3d.data.preprocess import Batch
 from online3d.geometry.voxel import voxelize_points
 from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.heads.fcaf3d import (
     FCAF3DHead,
-    FCAF3DHeadConfig,
     LevelPredictions,
     predict_boxes,
 )
@@ -32,52 +30,8 @@ from online3d.models.image.resnet import normalize_image
 from online3d.models.point.fusion import ImageFusion, project_to_pixels
 from online3d.models.point.sparse_resnet import (
     SparseResNet,
-    SparseResNetConfig,
-    sparse_resnet_small_config,
 )
 from online3d.sparse import make_sparse
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """FCAF3D-SV (+ adapters). Defaults: the paper's widths (GPU) at a 4 cm base voxel.
-
-    Attributes:
-        num_classes: object classes (18: SCANNET18).
-        voxel_size: base voxel edge, metres (levels at 2, 4, 8, 16 times this).
-        image: ResNet-FPN (depth, width, out_channels; ``decoder_channels`` unused) or None
-            for a point-only model.
-        backbone: :class:`SparseResNetConfig` (``in_channels`` must be 3: colours).
-        head: :class:`FCAF3DHeadConfig`.
-        adapters: memory-based adapters or None (SV model); see
-            :func:`detector_adapter_config` for the detector's level choice.
-    """
-
-    num_classes: int = 18
-    voxel_size: float = 0.04
-    image: ImageNetConfig | None = field(default_factory=ImageNetConfig)
-    backbone: SparseResNetConfig = field(default_factory=SparseResNetConfig)
-    head: FCAF3DHeadConfig = field(default_factory=FCAF3DHeadConfig)
-    adapters: AdapterConfig | None = None
-
-
-def detector_adapter_config(**changes: object) -> AdapterConfig:
-    """Adapters at the detector's levels: image res3..res5 (2, 3, 4) fed by point levels 1..3."""
-    base = {"image_levels": (2, 3, 4), "to2d_point_levels": (1, 2, 3)}
-    base.update(changes)
-    return AdapterConfig(**base)  # type: ignore[arg-type]
-
-
-def detector_small_config(
-    width: int = 16, prune_k: int = 4000, adapters: AdapterConfig | None = None
-) -> DetectorConfig:
-    """A CPU-sized detector: ResNet-18/width-16 FPN (32 ch), width-``width`` backbone."""
-    return DetectorConfig(
-        image=ImageNetConfig(depth=18, width=16, out_channels=32),
-        backbone=sparse_resnet_small_config(3, width),
-        head=FCAF3DHeadConfig(channels=2 * width, prune_k=prune_k),
-        adapters=adapters,
-    )
 
 
 @dataclass
