@@ -30,17 +30,26 @@ from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
 from online3d.train.loop import run_loop
 
 
-def augment(frames: list[FrameInput], rng: np.random.Generator) -> list[FrameInput]:
-    """Rotate a clip (or frame) about the world z axis and shift it in x / y.
-
-    Points and camera poses move together, so projections and the memory stay consistent.
-    """
-    angle = rng.uniform(0, 2 * math.pi)
+def random_world_transform(rng: np.random.Generator, right_angles: bool = False) -> torch.Tensor:
+    """(4, 4) random rotation about world z (any angle, or a multiple of 90 degrees, which
+    keeps axis-aligned boxes axis-aligned) followed by an x / y shift of up to 2 m."""
+    if right_angles:
+        angle = float(rng.integers(4)) * math.pi / 2
+    else:
+        angle = rng.uniform(0, 2 * math.pi)
     shift = rng.uniform(-2.0, 2.0, size=2)
     c, s = math.cos(angle), math.sin(angle)
     T = torch.eye(4)
     T[:2, :2] = torch.tensor([[c, -s], [s, c]])
     T[:2, 3] = torch.tensor(shift, dtype=torch.float32)
+    return T
+
+
+def transform_frames(frames: list[FrameInput], T: torch.Tensor) -> list[FrameInput]:
+    """Move points and camera poses of frames by the world transform ``T`` (4, 4).
+
+    Projections and the memory stay consistent because points and cameras move together.
+    """
     out = []
     for f in frames:
         pts = f.points @ T[:3, :3].t() + T[:3, 3]
@@ -59,6 +68,11 @@ def augment(frames: list[FrameInput], rng: np.random.Generator) -> list[FrameInp
             )  # fmt: skip
         )
     return out
+
+
+def augment(frames: list[FrameInput], rng: np.random.Generator) -> list[FrameInput]:
+    """Rotate a clip (or frame) about the world z axis and shift it in x / y."""
+    return transform_frames(frames, random_world_transform(rng))
 
 
 def scene_crop(
