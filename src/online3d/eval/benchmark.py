@@ -170,7 +170,7 @@ def run_benchmark_command(args: Any) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     result["table"] = table
     out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    from online3d.viz.render import plot_benchmark
+    from online3d.viz.plots import plot_benchmark
 
     plot_benchmark(
         {
