@@ -98,6 +98,10 @@ def load_config(path: str | Path) -> ExperimentConfig:
     return load_experiment(resolve_run(path) / CONFIG_NAME)
 
 
+TRAINING_ONLY_PREFIXES = ("aux_head.",)
+"""Weights that exist only while training (the 2D auxiliary head); skipped when absent."""
+
+
 def load_weights(
     model: torch.nn.Module, path: str | Path, allow_missing_prefix: str | None = None
 ) -> list[str]:
@@ -106,6 +110,8 @@ def load_weights(
     Args:
         allow_missing_prefix: keys of the model starting with this prefix may be absent from
             the file (an SV checkpoint loaded into an online model: ``"adapters."``).
+            Training-only weights in the file (``TRAINING_ONLY_PREFIXES``) are skipped when
+            the model has no such module.
 
     Returns:
         the model keys that kept their initial values.
@@ -114,6 +120,12 @@ def load_weights(
         state = load_file(str(path))
     except Exception as e:  # safetensors raises several types for broken files
         raise CheckpointError(f"{path}: cannot read weights ({e})") from e
+    own = model.state_dict().keys()
+    state = {
+        k: v
+        for k, v in state.items()
+        if k in own or not k.startswith(TRAINING_ONLY_PREFIXES)
+    }
     result = model.load_state_dict(state, strict=False)
     bad_missing = [
         k

@@ -29,7 +29,7 @@ def make_optimizer(
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.scheduler == "onecycle":
         sched: torch.optim.lr_scheduler.LRScheduler = torch.optim.lr_scheduler.OneCycleLR(
-            opt, max_lr=cfg.lr, total_steps=max(total_steps, 2), pct_start=0.1
+            opt, max_lr=cfg.lr, total_steps=max(total_steps, 20), pct_start=0.1
         )
     elif cfg.scheduler == "step":
         milestones = sorted({max(1, int(round(m * total_steps))) for m in cfg.milestones})
