@@ -40,6 +40,8 @@ class SceneState:
         frame_index: index of the frame of this step; step: steps processed (skips excluded).
         latency_ms: wall time of this step (0 for a skipped frame).
         skipped: the frame was rejected; reason: why.
+        frame_points: (P, 3) this step's sampled points; frame_scores: (P, C) their class
+            scores (before fusion); empty for a skipped frame.
     """
 
     points: np.ndarray
@@ -51,6 +53,8 @@ class SceneState:
     latency_ms: float
     skipped: bool = False
     reason: str = ""
+    frame_points: np.ndarray | None = None
+    frame_scores: np.ndarray | None = None
 
 
 class OnlinePerceiver:
@@ -108,7 +112,12 @@ class OnlinePerceiver:
         raise TypeError(f"step() takes a Frame or a mapping of Frame fields, got {type(frame)}")
 
     def _scene(
-        self, index: int, latency: float, skipped: bool = False, reason: str = ""
+        self,
+        index: int,
+        latency: float,
+        skipped: bool = False,
+        reason: str = "",
+        frame: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> SceneState:
         return SceneState(
             points=self.fusion.points().numpy(),
@@ -120,6 +129,8 @@ class OnlinePerceiver:
             latency_ms=latency,
             skipped=skipped,
             reason=reason,
+            frame_points=None if frame is None else frame[0].numpy(),
+            frame_scores=None if frame is None else frame[1].numpy(),
         )
 
     def step(self, frame: Frame | Mapping[str, Any]) -> SceneState:
@@ -150,7 +161,12 @@ class OnlinePerceiver:
             raise
         self.fusion.update(inp.points, scores, inp.colors)
         self.steps += 1
-        return self._scene(index, 1000 * (time.perf_counter() - t0))
+        latency = 1000 * (time.perf_counter() - t0)
+        return self._scene(index, latency, frame=(inp.points, scores))
+
+    def scene(self) -> SceneState:
+        """The current fused scene (as after the last processed frame)."""
+        return self._scene(-1, 0.0)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to pause a stream and resume it later (memory + fused scene)."""

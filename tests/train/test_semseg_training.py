@@ -1,0 +1,119 @@
+"""End-to-end training: the loss falls, resume is exact, stage 2 keeps the image model fixed."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file
+
+from online3d.config import (
+    AdapterConfig,
+    DataConfig,
+    ExperimentConfig,
+    ImageNetConfig,
+    SegmenterConfig,
+    TrainConfig,
+)
+from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
+from online3d.data.synth.generate import SynthConfig, SynthScene, generate_dataset
+from online3d.models.perception.build import build_segmenter
+from online3d.models.point.minkunet import MinkUNetConfig
+from online3d.train.semseg import train_semseg
+
+W = 8
+POINT = MinkUNetConfig(
+    in_channels=3, stem_channels=W, encoder_channels=(W, 2 * W, 2 * W, 4 * W),
+    encoder_blocks=(1, 1, 1, 1), decoder_channels=(2 * W, 2 * W, W, W),
+    decoder_blocks=(1, 1, 1, 1), stem_kernel=3,
+)  # fmt: skip
+MODEL = SegmenterConfig(voxel_size=0.08, image=ImageNetConfig(18, 8, 16), point=POINT)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    small = SynthConfig(frames=8, width=96, height=72, speed=(0.2, 0.3))
+    generate_dataset(root, 2, seed=11, config=small, progress=False)
+    return root
+
+
+def experiment(root, name, **train) -> ExperimentConfig:
+    pre = PreprocessConfig(num_points=1500)
+    return ExperimentConfig(
+        name=name,
+        model=MODEL,
+        data=DataConfig(
+            train_root=str(root), val_root=str(root), train=pre, test=pre, clip_length=3, clip_gap=1
+        ),  # fmt: skip
+        train=TrainConfig(
+            **{
+                "steps": 6,
+                "batch_size": 2,
+                "lr": 2e-3,
+                "log_every": 1,
+                "checkpoint_every": 1000,
+                **train,
+            }
+        ),  # fmt: skip
+    )
+
+
+def test_fixed_batch_loss_falls_by_30_percent():
+    torch.manual_seed(0)
+    scene = SynthScene.sample(3, 0, SynthConfig(frames=2, width=96, height=72))
+    batch = collate(
+        [preprocess_frame(f, PreprocessConfig(num_points=2000)) for f in scene.frames()]
+    )
+    model = build_segmenter(MODEL)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = F.cross_entropy(model(batch).logits, batch.labels, ignore_index=-1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def losses_of(run_dir) -> list[tuple[str, int, float]]:
+    rows = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines()]
+    return [(r["phase"], r["step"], r["loss"]) for r in rows]
+
+
+def test_resume_continues_exactly(data_root, tmp_path):
+    cfg = experiment(data_root, "resume", image_pretrain_steps=2)
+    full = tmp_path / "full"
+    train_semseg(cfg, full, progress=False)
+    part = tmp_path / "part"
+    out = train_semseg(cfg, part, progress=False, stop_after=3)  # killed in the main phase
+    assert out["phases"]["main"].get("interrupted")
+    train_semseg(cfg, part, resume=True, progress=False)
+    assert losses_of(part) == losses_of(full)
+    a, b = load_file(str(full / "model.safetensors")), load_file(str(part / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stage2_from_stage1_freezes_image_and_trains_adapters(data_root, tmp_path):
+    sv = tmp_path / "sv"
+    train_semseg(experiment(data_root, "sv", steps=2), sv, progress=False)
+    cfg = experiment(data_root, "online", stage=2, steps=3, scheduler="step", init_from=str(sv))
+    cfg = ExperimentConfig(name=cfg.name, model=SegmenterConfig(
+        voxel_size=MODEL.voxel_size, image=MODEL.image, point=POINT,
+        adapters=AdapterConfig(max_voxels=5000)), data=cfg.data, train=cfg.train)  # fmt: skip
+    online = tmp_path / "online"
+    train_semseg(cfg, online, progress=False)
+    before, after = (
+        load_file(str(sv / "model.safetensors")),
+        load_file(str(online / "model.safetensors")),
+    )
+    image_keys = [k for k in before if k.startswith("image_net.")]
+    assert image_keys and all(torch.equal(before[k], after[k]) for k in image_keys)
+    point_keys = [k for k in before if k.startswith("point_net.") and k.endswith("weight")]
+    assert any(not torch.equal(before[k], after[k]) for k in point_keys)
+    adapter_gain = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
+    assert adapter_gain and any(after[k].abs().sum() > 0 for k in adapter_gain)
+    assert all(torch.isfinite(torch.tensor(r[2])) for r in losses_of(online))
