@@ -61,6 +61,37 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    from online3d.demo import DEMO_SEED, ONLINE_CHECKPOINT, SV_CHECKPOINT
+
+    p = sub.add_parser("demo", help="online vs single-view perception of a fresh SynthRooms scene")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--seed", type=int, default=DEMO_SEED)
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--points", type=int, default=None, help="points per frame")
+    p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
+    p.add_argument("--sv-checkpoint", default=str(SV_CHECKPOINT))
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--quiet", action="store_true")
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    from online3d.demo import ONLINE_CHECKPOINT
+
+    p = sub.add_parser("run", help="online perception of a recorded sequence (PNG + .rrd)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scannet", dest="input", help="ScanNet export folder")
+    src.add_argument("--input", dest="input", help="any sequence: ScanNet, .sens, 7-Scenes, TUM")
+    p.add_argument("--out", default="out/run")
+    p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
+    p.add_argument("--points", type=int, default=None)
+    p.add_argument("--keyframe-interval", type=int, default=1)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="online3d", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -68,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_eval(sub)
     _add_benchmark(sub)
+    _add_demo(sub)
+    _add_run(sub)
     return parser
 
 
@@ -89,6 +122,14 @@ def main(argv: list[str] | None = None) -> int:
         from online3d.eval.benchmark import run_benchmark_command
 
         return run_benchmark_command(args)
+    if args.command == "demo":
+        from online3d.demo import run_demo_command
+
+        return run_demo_command(args)
+    if args.command == "run":
+        from online3d.demo import run_stream_command
+
+        return run_stream_command(args)
     raise AssertionError(args.command)
 
 

@@ -1,0 +1,196 @@
+"""``online3d demo`` and ``online3d run``: stream a scene through the online perceiver.
+
+The demo generates a fresh SynthRooms scene (a seed no training scene uses), streams it frame
+by frame through the shipped online segmenter and the single-view model, prints per-frame
+progress and latency, reports the final mIoU of both on the observed points, writes a PNG of the
+labelled scene beside the ground truth and a rerun recording (``.rrd``) of the stream.
+``online3d run`` does the same on any sequence a reader knows (ScanNet export, ``.sens``,
+7-Scenes, TUM), with ground truth only where the data has labels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from online3d.data.classes import SCANNET20
+from online3d.data.frame import Frame
+from online3d.data.preprocess import preprocess_frame
+from online3d.eval.semseg import ConfusionMatrix
+from online3d.eval.sequences import voxel_ground_truth
+from online3d.perceiver import OnlinePerceiver
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online"
+SV_CHECKPOINT = ASSETS / "semseg_synth_sv"
+DEMO_SEED = 90210
+"""Seed of the demo scene: no training or validation scene uses it."""
+
+
+def observed_ground_truth(
+    perceiver: OnlinePerceiver, frames: list[Frame]
+) -> tuple[np.ndarray, np.ndarray]:
+    """GT label of every fused voxel of ``perceiver`` (-1 unknown) from the frames' labels.
+
+    Uses the same sampled points the perceiver saw (the one preprocessing path is
+    deterministic for a given frame).
+    """
+    inputs = [preprocess_frame(f, perceiver.preprocess) for f in frames]
+    if any(x.labels is None for x in inputs):
+        raise ValueError("frames without semantic labels have no ground truth")
+    pts = torch.cat([x.points for x in inputs])
+    labs = torch.cat([x.labels for x in inputs])  # type: ignore[misc]
+    keys, gt = voxel_ground_truth(pts, labs, perceiver.fusion.voxel_size, len(SCANNET20))
+    pos = torch.searchsorted(keys, perceiver.fusion.keys).clamp(max=len(keys) - 1)
+    hit = keys[pos] == perceiver.fusion.keys
+    out = torch.where(hit, gt[pos], torch.full_like(pos, -1))
+    return out.numpy(), perceiver.fusion.points().numpy()
+
+
+def stream(
+    perceivers: dict[str, OnlinePerceiver],
+    frames: Iterable[Frame],
+    recorder: Any | None = None,
+    progress: bool = True,
+    total: int | None = None,
+) -> tuple[list[Frame], dict[str, list[float]]]:
+    """Feed every frame to every perceiver; log the first one's stream to ``recorder``."""
+    seen: list[Frame] = []
+    latency: dict[str, list[float]] = {k: [] for k in perceivers}
+    main = next(iter(perceivers))
+    bar = tqdm(frames, total=total, desc="stream", unit="frame", disable=not progress)
+    for step, frame in enumerate(bar):
+        states = {k: p.step(frame) for k, p in perceivers.items()}
+        if states[main].skipped:
+            continue
+        seen.append(frame)
+        for k, s in states.items():
+            latency[k].append(s.latency_ms)
+        bar.set_postfix({f"{k} ms": f"{v[-1]:.0f}" for k, v in latency.items()})
+        if recorder is not None:
+            recorder.log_frame(step, frame.rgb, frame.depth, frame.K, frame.T_wc, frame.semantic)
+            recorder.log_metric(step, "latency_ms", states[main].latency_ms)
+            if step % 5 == 0:
+                s = states[main]
+                recorder.log_scene(step, s.points, s.labels)
+    return seen, latency
+
+
+def _panels(perceivers: dict[str, OnlinePerceiver], gt: np.ndarray | None, camera: np.ndarray):
+    from online3d.viz.render import ScenePanel
+
+    panels = []
+    for name, p in perceivers.items():
+        scene = p.scene()
+        panels.append(ScenePanel(name, scene.points, labels=scene.labels, camera_path=camera))
+    first = next(iter(perceivers.values())).scene()
+    if gt is not None:
+        panels.append(ScenePanel("ground truth", first.points, labels=gt, camera_path=camera))
+    else:
+        rgb = (first.colors * 255).clip(0, 255).astype(np.uint8)
+        panels.append(ScenePanel("colour", first.points, colors=rgb, camera_path=camera))
+    return panels
+
+
+def run_perception(
+    perceivers: dict[str, OnlinePerceiver],
+    frames: Iterable[Frame],
+    out_dir: Path,
+    title: str,
+    progress: bool = True,
+    total: int | None = None,
+) -> dict[str, Any]:
+    """Stream, score (where labels exist), write ``scene.png``, ``stream.rrd``, ``summary.json``."""
+    from online3d.viz.recording import StreamRecorder
+    from online3d.viz.render import render_scene_views
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with StreamRecorder(out_dir / "stream.rrd") as rec:
+        seen, latency = stream(perceivers, frames, rec, progress, total)
+        main = next(iter(perceivers.values()))
+        scene = main.scene()
+        rec.log_scene(len(seen), scene.points, scene.labels)
+    if not seen:
+        raise SystemExit("no valid frame in the stream: nothing to show")
+    summary: dict[str, Any] = {"frames": len(seen), "methods": {}}
+    gt = None
+    if all(f.semantic is not None for f in seen):
+        gt, _ = observed_ground_truth(main, seen)
+    for name, p in perceivers.items():
+        entry: dict[str, Any] = {
+            "median_latency_ms": float(np.median(latency[name])),
+            "voxels": len(p.fusion),
+        }
+        if gt is not None:
+            g, _ = observed_ground_truth(p, seen)
+            cm = ConfusionMatrix(len(SCANNET20))
+            cm.update(p.fusion.labels().numpy(), g)
+            entry["miou"], entry["macc"] = cm.miou(), cm.macc()
+        summary["methods"][name] = entry
+    camera = np.stack([f.T_wc[:3, 3] for f in seen])
+    texts = []
+    for name, e in summary["methods"].items():
+        iou = f", mIoU {100 * e['miou']:.1f}" if "miou" in e else ""
+        texts.append(f"{name}: {e['median_latency_ms']:.0f} ms/frame{iou}")
+    panels = _panels(perceivers, gt, camera)
+    for panel, text in zip(panels, texts, strict=False):
+        panel.text = text
+    render_scene_views(panels, out_dir / "scene.png", title=title, view="both")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _print_summary(summary: dict[str, Any], out_dir: Path) -> None:
+    print(f"\n{summary['frames']} frames")
+    for name, e in summary["methods"].items():
+        iou = f"  mIoU {100 * e['miou']:5.1f}  mAcc {100 * e['macc']:5.1f}" if "miou" in e else ""
+        print(f"  {name:<14} median {e['median_latency_ms']:6.1f} ms/frame{iou}")
+    print(f"wrote {out_dir / 'scene.png'}, {out_dir / 'stream.rrd'} (open with `rerun`), "
+          f"{out_dir / 'summary.json'}")  # fmt: skip
+
+
+def run_demo_command(args: Any) -> int:
+    from online3d.data.synth.generate import SynthConfig, SynthScene
+
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    perceivers = {
+        "online": OnlinePerceiver.from_checkpoint(args.checkpoint, args.device, args.points),
+        "single-view": OnlinePerceiver.from_checkpoint(
+            args.sv_checkpoint, args.device, args.points
+        ),
+    }
+    scene = SynthScene.sample(args.seed, 0, SynthConfig(frames=args.frames))
+    print(f"demo: SynthRooms scene seed {args.seed} ({scene.room_type}, "
+          f"{len(scene.objects)} objects), {args.frames} frames")  # fmt: skip
+    out = Path(args.out)
+    summary = run_perception(perceivers, scene.frames(), out, f"SynthRooms {scene.name}",
+                             progress=not args.quiet, total=args.frames)  # fmt: skip
+    summary["seconds"] = time.perf_counter() - t0
+    _print_summary(summary, out)
+    return 0
+
+
+def run_stream_command(args: Any) -> int:
+    from online3d.data.readers import open_sequence
+
+    torch.set_num_threads(args.threads)
+    kwargs = {}
+    if args.keyframe_interval > 1:
+        kwargs["keyframe_interval"] = args.keyframe_interval
+    reader = open_sequence(args.input, **kwargs)
+    perceivers = {
+        "online": OnlinePerceiver.from_checkpoint(args.checkpoint, args.device, args.points)
+    }
+    out = Path(args.out)
+    summary = run_perception(perceivers, reader, out, f"{reader.name}", progress=not args.quiet,
+                             total=len(reader))  # fmt: skip
+    _print_summary(summary, out)
+    return 0
