@@ -20,6 +20,15 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--preview", action="store_true", help="write a contact-sheet PNG per scene")
     p.add_argument("--pose-jitter", type=float, default=0.0, help="pose noise, metres / radians")
+    p.add_argument(
+        "--speed",
+        type=float,
+        nargs=2,
+        default=(0.01, 0.02),
+        metavar=("MIN", "MAX"),
+        help="camera metres per frame (default: a 30 Hz hand-held scan; 0.05 0.2 gives a "
+        "keyframe stream that walks the whole room in ~100 frames)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -53,10 +53,26 @@ SCENENN16_FROM_SCANNET20 = np.array(
 # A qualitative palette (RGB uint8) per SCANNET20 class, for pictures; ignore is grey.
 SCANNET20_COLORS = np.array(
     [
-        (174, 199, 232), (152, 223, 138), (31, 119, 180), (255, 187, 120), (188, 189, 34),
-        (140, 86, 75), (255, 152, 150), (214, 39, 40), (197, 176, 213), (148, 103, 189),
-        (196, 156, 148), (23, 190, 207), (247, 182, 210), (219, 219, 141), (255, 127, 14),
-        (158, 218, 229), (44, 160, 44), (112, 128, 144), (227, 119, 194), (82, 84, 163),
+        (174, 199, 232),
+        (152, 223, 138),
+        (31, 119, 180),
+        (255, 187, 120),
+        (188, 189, 34),
+        (140, 86, 75),
+        (255, 152, 150),
+        (214, 39, 40),
+        (197, 176, 213),
+        (148, 103, 189),
+        (196, 156, 148),
+        (23, 190, 207),
+        (247, 182, 210),
+        (219, 219, 141),
+        (255, 127, 14),
+        (158, 218, 229),
+        (44, 160, 44),
+        (112, 128, 144),
+        (227, 119, 194),
+        (82, 84, 163),
     ],
     dtype=np.uint8,
 )
@@ -113,8 +129,7 @@ def read_scannet_label_map(tsv_path: str | Path) -> dict[int, int]:
                 mapping[raw] = nyu
     except FileNotFoundError as e:
         raise LabelMapError(
-            f"{path}: label map not found; pass the path of ScanNet's "
-            "scannetv2-labels.combined.tsv"
+            f"{path}: label map not found; pass the path of ScanNet's scannetv2-labels.combined.tsv"
         ) from e
     except UnicodeDecodeError as e:
         raise LabelMapError(f"{path}: not a text TSV file ({e})") from e
