@@ -53,7 +53,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="the online benchmark (paper Table 3) on held-out scenes")
-    p.add_argument("--task", choices=["semseg"], default="semseg")
+    p.add_argument("--task", choices=["semseg", "detection"], default="semseg")
     p.add_argument("--data", required=True, help="folder of validation scenes")
     p.add_argument(
         "--method",
@@ -64,7 +64,7 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=int, default=20000, help="points per frame")
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
-    p.add_argument("--out", default="benchmarks/results/online_semseg")
+    p.add_argument("--out", default=None, help="default benchmarks/results/online_<task>")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")
@@ -124,10 +124,22 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_train_command(args)
     if args.command == "eval":
+        from online3d.train.checkpoint import load_config
+
+        if load_config(args.checkpoint).task == "detection":
+            from online3d.eval.detection_eval import run_eval_detection_command
+
+            return run_eval_detection_command(args)
         from online3d.eval.evaluate import run_eval_command
 
         return run_eval_command(args)
     if args.command == "benchmark":
+        if args.out is None:
+            args.out = f"benchmarks/results/online_{args.task}"
+        if args.task == "detection":
+            from online3d.eval.detection_benchmark import run_detection_benchmark_command
+
+            return run_detection_benchmark_command(args)
         from online3d.eval.benchmark import run_benchmark_command
 
         return run_benchmark_command(args)

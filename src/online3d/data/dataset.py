@@ -114,7 +114,7 @@ def load_scene_ground_truth(scene_dir: str | Path, label_map: str | None = None)
     scene_dir = Path(scene_dir)
     name = scene_dir.name
     if (scene_dir / f"{name}_scene.ply").is_file():
-        from online3d.data.synth.generate import load_synth_scene
+        from online3d.data.synth import load_synth_scene
 
         return load_synth_scene(scene_dir)
     if (scene_dir / f"{name}_vh_clean_2.labels.ply").is_file():

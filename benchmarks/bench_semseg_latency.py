@@ -1,0 +1,127 @@
+"""Per-frame latency: the online step vs the single-view step vs offline re-processing.
+
+After k = 10, 50, 200 keyframes of one SynthRooms stream, time
+- the online segmenter's step (memory holding the k-1 previous frames),
+- the single-view segmenter's step (one frame, no memory),
+- offline re-processing: the point-only model run on everything seen so far (k frames),
+as medians over a few repeats, in one run (ratios are what to compare on a shared machine).
+Also times MkNet-SV at 5k and 20k points per frame (issue 3's figure).
+
+    .venv/bin/python benchmarks/bench_semseg_latency.py [--online RUN --sv RUN --offline RUN]
+
+Without run folders the configs' untrained models are timed (latency does not depend on the
+weights of a segmenter). Prints a table, writes benchmarks/results/bench_semseg_latency.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from online3d.config import load_experiment
+from online3d.data.preprocess import FrameInput, PreprocessConfig, collate, preprocess_frame
+from online3d.data.synth.generate import SynthConfig, SynthScene
+from online3d.eval.evaluate import load_segmenter
+from online3d.models.perception.build import build_segmenter
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def model_from(run: str | None, config: str):
+    if run:
+        return load_segmenter(run)[0]
+    return build_segmenter(load_experiment(ROOT / "configs" / config).model).eval()
+
+
+def timed(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(1000 * (time.perf_counter() - t0))
+    return statistics.median(ts)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--online")
+    ap.add_argument("--sv")
+    ap.add_argument("--offline")
+    ap.add_argument("--points", type=int, default=20000)
+    ap.add_argument("--keyframes", type=int, nargs="+", default=[10, 50, 200])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_semseg_latency.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    online = model_from(args.online, "semseg_synth_online.json")
+    sv = model_from(args.sv, "semseg_synth_sv.json")
+    offline = model_from(args.offline, "semseg_synth_offline.json")
+    kmax = max(args.keyframes) + args.repeats
+    scene = SynthScene.sample(3, 0, SynthConfig(frames=kmax, speed=(0.05, 0.2)))
+    pre = PreprocessConfig(num_points=args.points)
+    inputs: list[FrameInput] = [preprocess_frame(f, pre) for f in scene.frames()]
+    rows = []
+    with torch.no_grad():
+        for n in (5000, 20000):
+            b = collate([preprocess_frame(next(scene.frames()), PreprocessConfig(num_points=n))])
+            sv(b)  # warm-up
+            rows.append({"what": f"MkNet-SV step, {n} points", "ms": timed(lambda b=b: sv(b), 5)})
+        state = online.new_state()
+        done = 0
+        results = {}
+        for k in sorted(args.keyframes):
+            while done < k - 1:
+                online(collate([inputs[done]]), state)
+                done += 1
+            steps = []
+            for _ in range(args.repeats):  # the k-th, (k+1)-th, ... steps
+                b = collate([inputs[done]])
+                t0 = time.perf_counter()
+                online(b, state)
+                steps.append(1000 * (time.perf_counter() - t0))
+                done += 1
+            k_sv = timed(lambda k=k: sv(collate([inputs[k - 1]])), args.repeats)
+            seen = inputs[:k]
+            joined = FrameInput(
+                torch.cat([f.points for f in seen]), torch.cat([f.colors for f in seen]),
+                torch.zeros((1, 2)), torch.zeros((1, 1, 3), dtype=torch.uint8), torch.eye(3),
+                torch.eye(4), None, None, 0, "all",
+            )  # fmt: skip
+            k_off = timed(lambda j=joined: offline(collate([j])), max(1, args.repeats - 1))
+            results[k] = {
+                "online_ms": statistics.median(steps),
+                "sv_ms": k_sv,
+                "offline_ms": k_off,
+                "online_over_sv": statistics.median(steps) / k_sv,
+                "offline_over_online": k_off / statistics.median(steps),
+                "memory_voxels": {str(j): len(m) for j, m in state.point_memory.items()},
+                "points_seen": int(sum(len(f.points) for f in seen)),
+            }
+    print(f"{'what':<34}{'ms':>10}")
+    for r in rows:
+        print(f"{r['what']:<34}{r['ms']:>10.1f}")
+    print(f"\n{'keyframes':>10}{'online ms':>12}{'SV ms':>10}{'offline ms':>12}"
+          f"{'online/SV':>11}{'offline/online':>16}")  # fmt: skip
+    for k, r in results.items():
+        print(f"{k:>10}{r['online_ms']:>12.1f}{r['sv_ms']:>10.1f}{r['offline_ms']:>12.1f}"
+              f"{r['online_over_sv']:>11.2f}{r['offline_over_online']:>16.2f}")  # fmt: skip
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({
+        "benchmark": "semseg_latency", "points": args.points, "threads": args.threads,
+        "sv_steps": rows, "keyframes": {str(k): v for k, v in results.items()},
+        "checkpoints": {"online": args.online, "sv": args.sv, "offline": args.offline},
+        "machine": platform.platform(), "cpu_threads": torch.get_num_threads(),
+    }, indent=2))  # fmt: skip
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    main()

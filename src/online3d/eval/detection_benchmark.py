@@ -1,0 +1,206 @@
+"""The online detection benchmark (paper Table 3, detection rows): rooms split into 1/5/10
+sequences or sequences of 5/10/15 keyframes; memory and box fusion reset per sequence; each
+sequence scored (AP@0.25 / AP@0.5) against the boxes of the objects it observed.
+
+Rows are checkpoints: an offline detector (point-only, stage 0, run once on each sequence's
+concatenated points), FCAF3D-SV (frame by frame + box fusion) and FCAF3D-SV + adapters
+(online, memory + box fusion). The settings, the method rows and the splits are those of the
+semseg benchmark (:mod:`online3d.eval.benchmark`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from online3d.data.classes import SCANNET18
+from online3d.data.dataset import list_scenes, load_scene_boxes
+from online3d.data.preprocess import PreprocessConfig
+from online3d.data.readers import ScanNetExportReader
+from online3d.eval.benchmark import SETTINGS, Method
+from online3d.eval.detection import DetectionEvaluator
+from online3d.eval.detection_eval import (
+    json_safe,
+    load_detector,
+    predict_frames,
+    run_detector_sequence,
+    run_offline_sequence,
+    sequence_boxes,
+)
+from online3d.eval.sequences import preprocess_all, split_sequences
+
+
+def parse_methods(specs: list[str]) -> list[Method]:
+    """``NAME:KIND=RUN_DIR`` strings (KIND offline, sv or online) as :class:`Method` rows."""
+    methods = []
+    for spec in specs:
+        try:
+            head, run = spec.split("=", 1)
+            name, kind = head.rsplit(":", 1)
+        except ValueError:
+            raise SystemExit(
+                f"--method {spec!r}: expected NAME:KIND=RUN_DIR with KIND offline, sv or online"
+            ) from None
+        if kind not in ("offline", "sv", "online"):
+            raise SystemExit(f"--method {spec!r}: KIND must be offline, sv or online")
+        methods.append(Method(name, run, kind))
+    if not methods:
+        raise SystemExit("online3d benchmark: give at least one --method NAME:KIND=RUN_DIR")
+    return methods
+
+
+def _load_models(methods: list[Method], device: str) -> tuple[dict[str, Any], int]:
+    models: dict[str, Any] = {}
+    min_points = None
+    for m in methods:
+        model, cfg = load_detector(m.run, device)
+        if m.kind == "online" and not model.online:
+            raise ValueError(f"{m.name}: {m.run} has no adapters but is listed as online")
+        if m.kind == "offline" and getattr(model, "image_net", None) is not None:
+            raise ValueError(
+                f"{m.name}: {m.run} uses images; an offline row needs a point-only (stage 0) "
+                "detector"
+            )
+        models[m.name] = model
+        min_points = cfg.data.min_box_points if min_points is None else min_points
+    assert min_points is not None
+    return models, min_points
+
+
+def run_detection_benchmark(
+    methods: list[Method],
+    data_root: str | Path,
+    preprocess: PreprocessConfig,
+    max_scenes: int | None = None,
+    keyframe_interval: int = 1,
+    device: str = "cpu",
+    progress: bool = True,
+    min_box_points: int | None = None,
+    score_threshold: float = 0.01,
+    label_map: str | None = None,
+) -> dict[str, Any]:
+    """Every method on every setting of :data:`online3d.eval.benchmark.SETTINGS`.
+
+    Args:
+        methods: rows (checkpoint folders of detection runs).
+        data_root: folder of validation scenes (ScanNet layout with boxes).
+        preprocess: per-frame point sampling.
+        min_box_points: points of a sequence on an object for its box to count (default: the
+            first method's ``data.min_box_points``).
+        score_threshold: per-frame box decoding threshold.
+
+    Returns:
+        ``{"task": "detection", "columns", "methods", "scenes", "results": {method: {setting:
+        DetectionEvaluator.compute()}}, ...}``.
+    """
+    if not methods:
+        raise ValueError("run_detection_benchmark: no methods")
+    scenes = list_scenes(data_root, max_scenes)
+    models, cfg_points = _load_models(methods, device)
+    min_pts = cfg_points if min_box_points is None else min_box_points
+    num_classes = next(iter(models.values())).num_classes
+    evs = {(m.name, s[0]): DetectionEvaluator(num_classes) for m in methods for s in SETTINGS}
+    sequences = {s[0]: 0 for s in SETTINGS}
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(scenes) * len(methods), desc="benchmark", disable=not progress)
+    for scene in scenes:
+        reader = ScanNetExportReader(scene, label_map=label_map,
+                                     keyframe_interval=keyframe_interval)  # fmt: skip
+        inputs = preprocess_all(reader, preprocess)
+        boxes = load_scene_boxes(scene, label_map)
+        splits = {label: split_sequences(len(inputs), mode, value)
+                  for label, mode, value in SETTINGS}  # fmt: skip
+        for label, seqs in splits.items():
+            sequences[label] += len(seqs)
+        for m in methods:
+            model = models[m.name]
+            cached = None
+            if m.kind == "sv":  # per-frame boxes do not depend on the split: decode once
+                cached, _ = predict_frames(
+                    model, inputs, online=False, score_threshold=score_threshold, device=device
+                )
+            for label, seqs in splits.items():
+                for seq in seqs:
+                    part = [inputs[i] for i in seq]
+                    if m.kind == "offline":
+                        res = run_offline_sequence(model, part, score_threshold, device=device)
+                    else:
+                        res = run_detector_sequence(
+                            model, part, online=m.kind == "online",
+                            score_threshold=score_threshold, device=device,
+                            cached=None if cached is None else [cached[i] for i in seq],
+                        )  # fmt: skip
+                    gt = sequence_boxes(part, boxes, min_pts)
+                    evs[(m.name, label)].add_scene(res.boxes, res.scores, res.classes,
+                                                   gt.boxes, gt.classes)  # fmt: skip
+            bar.update(1)
+    bar.close()
+    return {
+        "task": "detection",
+        "data": str(data_root),
+        "scenes": [s.name for s in scenes],
+        "num_points": preprocess.num_points,
+        "min_box_points": min_pts,
+        "classes": list(SCANNET18[:num_classes]),
+        "columns": [s[0] for s in SETTINGS],
+        "sequences": sequences,
+        "methods": [m.__dict__ for m in methods],
+        "seconds": time.perf_counter() - t0,
+        "results": {
+            m.name: {s[0]: evs[(m.name, s[0])].compute() for s in SETTINGS} for m in methods
+        },
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None or math.isnan(x) else f"{100 * x:.1f}"
+
+
+def format_detection_benchmark(result: dict[str, Any]) -> str:
+    """Plain-text table: one row per method, ``mAP@0.25 / mAP@0.5`` (%) per setting."""
+    cols = result["columns"]
+    width = max(len("method"), *(len(n) for n in result["results"])) + 2
+    head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
+    lines = [head, "-" * len(head)]
+    for name, per in result["results"].items():
+        cells = [f"{_pct(per[c]['mAP@0.25'])} / {_pct(per[c]['mAP@0.5'])}" for c in cols]
+        lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
+    lines.append("(mAP@0.25 / mAP@0.5, %)")
+    return "\n".join(lines)
+
+
+def _plot(result: dict[str, Any], key: str, path: Path) -> None:
+    from online3d.viz.plots import plot_benchmark
+
+    rows = {n: [None if math.isnan(p[c][key]) else 100 * p[c][key] for c in result["columns"]]
+            for n, p in result["results"].items()}  # fmt: skip
+    plot_benchmark({"columns": result["columns"], "rows": rows, "metric": f"{key} (%)"}, path)
+
+
+def run_detection_benchmark_command(args: Any) -> int:
+    """``online3d benchmark --task detection``: the argparse namespace of the semseg benchmark
+    (data, method, points, max_scenes, keyframe_interval, out, device, threads, quiet)."""
+    methods = parse_methods(list(args.method or []))
+    torch.set_num_threads(args.threads)
+    pre = PreprocessConfig(num_points=args.points)
+    result = run_detection_benchmark(methods, args.data, pre, args.max_scenes,
+                                     args.keyframe_interval, args.device,
+                                     progress=not args.quiet)  # fmt: skip
+    table = format_detection_benchmark(result)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result["table"] = table
+    out.with_suffix(".json").write_text(json.dumps(json_safe(result), indent=2))
+    png25 = out.with_suffix(".png")
+    png50 = out.with_name(out.name + "_map50.png")
+    _plot(result, "mAP@0.25", png25)
+    _plot(result, "mAP@0.5", png50)
+    print(f"wrote {out.with_suffix('.json')}, {png25} and {png50}")
+    return 0

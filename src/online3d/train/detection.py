@@ -1,0 +1,278 @@
+"""Training the 3D detector: stage 0 (offline, reconstructed scenes), 1 (single frames, FCAF3D-SV)
+and 2 (clips with memory-based adapters).
+
+The shape follows :mod:`online3d.train.semseg`:
+
+- stage 0: the point-only detector (``detector.image`` null) on square crops of the
+  reconstructed scene point clouds (``load_scene_ground_truth``); targets are the full boxes of
+  the instances with at least ``data.min_box_points`` points in the crop;
+- stage 1: random single keyframes, ``train.batch_size`` per step; a frame's targets are the
+  full (amodal) scene boxes of the objects it observes (>= ``min_box_points`` sampled points);
+- stage 2: clips of ``clip_length`` keyframes ``clip_gap`` apart, one memory (StreamState) per
+  batch reset per clip, the loss averaged over the clip with gradients through the memory,
+  the image model frozen, adapters initialised from the stage-1 checkpoint (``init_from``).
+
+Augmentation is a rotation about world z by a multiple of 90 degrees plus an x / y shift (so
+axis-aligned boxes stay axis-aligned), the same for every frame of a clip and applied to its
+boxes too. Everything random derives from ``(seed, stage, step)``, so a resumed run draws the
+same data as an uninterrupted one. Frames that observe no box still train (background only).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from online3d.config import ExperimentConfig
+from online3d.data.dataset import (
+    ClipIndex,
+    SceneBoxes,
+    SceneFrames,
+    list_scenes,
+    load_scene_boxes,
+    load_scene_ground_truth,
+)
+from online3d.data.preprocess import FrameInput, collate
+from online3d.models.perception.build_detector import build_detector
+from online3d.models.perception.detector import Detector
+from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
+from online3d.train.loop import run_loop
+from online3d.train.semseg import _freeze, random_world_transform, scene_crop, transform_frames
+
+Targets = tuple[torch.Tensor, torch.Tensor]
+
+
+def transform_boxes(boxes: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Axis-aligned boxes moved by the world transform ``T``.
+
+    Args:
+        boxes: (M, 6) float ``(xmin, ymin, zmin, xmax, ymax, zmax)``, world metres.
+        T: (4, 4) rigid transform; exact for rotations about z by multiples of 90 degrees
+            (any other rotation gives the axis-aligned hull of the moved box).
+
+    Returns:
+        (M, 6) float32 boxes: min / max of the 8 moved corners.
+    """
+    boxes = boxes.to(torch.float32).reshape(-1, 6)
+    if len(boxes) == 0:
+        return boxes.clone()
+    lo, hi = boxes[:, :3], boxes[:, 3:]
+    bits = torch.tensor(
+        [[(k >> 0) & 1, (k >> 1) & 1, (k >> 2) & 1] for k in range(8)], dtype=torch.bool
+    )
+    corners = torch.where(bits[None], hi[:, None, :], lo[:, None, :])  # (M, 8, 3)
+    moved = corners @ T[:3, :3].t().to(torch.float32) + T[:3, 3].to(torch.float32)
+    return torch.cat([moved.min(1).values, moved.max(1).values], dim=1)
+
+
+def observed_targets(
+    instances: torch.Tensor | None,
+    boxes: SceneBoxes,
+    min_points: int,
+    T: torch.Tensor | None = None,
+    where: str = "frame",
+) -> Targets:
+    """Training targets of one sample: the full scene boxes of the objects it observes.
+
+    Args:
+        instances: (N,) int64 instance id of each sampled point (0 = none).
+        boxes: the scene's GT boxes keyed by instance.
+        min_points: an object is observed with at least this many sampled points.
+        T: optional (4, 4) augmentation applied to the sample (moves the boxes too).
+        where: names the sample in errors.
+
+    Returns:
+        boxes (M, 6) float32 world metres and classes (M,) int64 SCANNET18 indices.
+    """
+    if instances is None:
+        raise ValueError(
+            f"{where}: no instance ids; detection training needs instance-filt/ frames "
+            "(or instance labels in the scene point cloud)"
+        )
+    seen = boxes.observed(instances.cpu().numpy(), min_points)
+    bx = torch.from_numpy(seen.boxes.astype(np.float32)).reshape(-1, 6)
+    if T is not None:
+        bx = transform_boxes(bx, T)
+    return bx, torch.from_numpy(seen.classes.astype(np.int64))
+
+
+def augment_with_boxes(
+    samples: list[FrameInput], targets: list[Targets], rng: np.random.Generator
+) -> tuple[list[FrameInput], list[Targets]]:
+    """One random right-angle world transform for all ``samples`` (a clip) and their boxes."""
+    T = random_world_transform(rng, right_angles=True)
+    moved = [(transform_boxes(b, T), c) for b, c in targets]
+    return transform_frames(samples, T), moved
+
+
+def _detection_loss(
+    model: Detector, samples: list[FrameInput], targets: list[Targets], state: Any = None
+) -> dict[str, torch.Tensor]:
+    out = model(collate(samples), state)
+    return model.loss(out, [t[0] for t in targets], [t[1] for t in targets])
+
+
+def _logs(parts: dict[str, torch.Tensor], targets: list[Targets]) -> dict[str, float]:
+    logs = {k: float(v.item()) for k, v in parts.items() if k != "total"}
+    logs["gt_boxes"] = float(np.mean([len(t[0]) for t in targets])) if targets else 0.0
+    return logs
+
+
+def _check_config(config: ExperimentConfig) -> None:
+    tc, det = config.train, config.detector
+    if config.task != "detection" or det is None:
+        raise ValueError(
+            f"{config.name}: train_detection needs task 'detection' and a 'detector' section "
+            f"(got task {config.task!r}, detector {'set' if det else 'null'})"
+        )
+    if tc.stage not in (0, 1, 2):
+        raise ValueError(f"{config.name}: train.stage must be 0, 1 or 2, got {tc.stage}")
+    if tc.stage == 0 and det.image is not None:
+        raise ValueError(
+            f"{config.name}: the offline detector (stage 0) is point-only: set detector.image "
+            "to null"
+        )
+    if tc.stage == 2 and det.adapters is None:
+        raise ValueError(f"{config.name}: stage 2 needs detector.adapters in the config")
+    if tc.image_pretrain_steps:
+        raise ValueError(
+            f"{config.name}: train.image_pretrain_steps is for semseg (2D labels); the detector's "
+            "image model trains with the detector in stage 1, so set it to 0"
+        )
+
+
+def train_detection(
+    config: ExperimentConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Train a detector as ``config`` says; write checkpoints into ``run_dir``.
+
+    Args:
+        config: a task "detection" experiment (``config.detector`` set).
+        run_dir: the run folder (config.json, model.safetensors, train_state.pt, log.jsonl).
+        resume: continue from the run folder's weights and train state.
+        progress: show a progress bar.
+        stop_after: stop with a checkpoint after this many steps (tests of exact resume).
+
+    Returns:
+        ``{"phases": {"main": run_loop summary}}``.
+    """
+    _check_config(config)
+    tc, dc = config.train, config.data
+    assert config.detector is not None
+    torch.set_num_threads(tc.num_threads)
+    torch.manual_seed(tc.seed)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scenes = list_scenes(dc.train_root, dc.max_scenes)
+    model = build_detector(config.detector)
+    if tc.init_from:
+        init = Path(tc.init_from)
+        load_weights(model, init / WEIGHTS_NAME if init.is_dir() else init,
+                     allow_missing_prefix="adapters.")  # fmt: skip
+    if resume and (run_dir / WEIGHTS_NAME).is_file():
+        load_weights(model, run_dir / WEIGHTS_NAME)
+
+    frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
+    if frozen_image:
+        _freeze(model.image_net)
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    def keep_frozen_eval() -> None:
+        if frozen_image:
+            _freeze(model.image_net)
+
+    if tc.stage == 0:
+        gts = [load_scene_ground_truth(s, dc.label_map) for s in scenes]
+        gt_boxes = [
+            SceneBoxes(g.boxes.astype(np.float32), g.box_classes.astype(np.int64),
+                       g.box_instances.astype(np.int64))
+            for g in gts
+        ]  # fmt: skip
+
+        def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+            rng = np.random.default_rng([tc.seed, 4, step])
+            picks = [int(i) for i in rng.choice(len(gts), tc.batch_size)]
+            samples = [scene_crop(gts[i], dc.offline_crop, dc.offline_points, rng) for i in picks]
+            targets = [
+                observed_targets(s.instances, gt_boxes[i], dc.min_box_points,
+                                 where=f"scene {scenes[i].name}")
+                for s, i in zip(samples, picks, strict=True)
+            ]  # fmt: skip
+            moved = [
+                augment_with_boxes([s], [t], rng) for s, t in zip(samples, targets, strict=True)
+            ]
+            parts = _detection_loss(model, [m[0][0] for m in moved], [m[1][0] for m in moved])
+            return parts["total"], _logs(parts, targets)
+
+        return _run(model, config, run_dir, main_loss, params, resume, progress, stop_after)
+
+    frames = SceneFrames(scenes, dc.keyframe_interval, dc.label_map)
+    boxes = [load_scene_boxes(s, dc.label_map) for s in scenes]
+
+    def load(ref: Any, rng: np.random.Generator) -> tuple[FrameInput, Targets]:
+        f = frames.load(ref, dc.train, rng)
+        where = f"{scenes[ref.scene].name} keyframe {ref.position}"
+        return f, observed_targets(f.instances, boxes[ref.scene], dc.min_box_points, where=where)
+
+    if tc.stage == 1:
+
+        def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+            keep_frozen_eval()
+            rng = np.random.default_rng([tc.seed, 2, step])
+            samples, targets = [], []
+            for i in rng.choice(len(frames), tc.batch_size):
+                f, t = load(frames.refs[int(i)], rng)
+                (f,), (t,) = augment_with_boxes([f], [t], rng)
+                samples.append(f)
+                targets.append(t)
+            parts = _detection_loss(model, samples, targets)
+            return parts["total"], _logs(parts, targets)
+
+    else:
+        clips = ClipIndex(frames, dc.clip_length, dc.clip_gap)
+
+        def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
+            keep_frozen_eval()
+            rng = np.random.default_rng([tc.seed, 3, step])
+            per_clip = []
+            for i in rng.choice(len(clips), tc.batch_size):
+                loaded = [load(r, rng) for r in clips.refs(int(i))]
+                per_clip.append(augment_with_boxes([x[0] for x in loaded],
+                                                   [x[1] for x in loaded], rng))  # fmt: skip
+            state = model.new_state()
+            total = torch.zeros(())
+            sums: dict[str, float] = {}
+            for t in range(dc.clip_length):
+                targets = [clip[1][t] for clip in per_clip]
+                parts = _detection_loss(model, [clip[0][t] for clip in per_clip], targets, state)
+                total = total + parts["total"]
+                for k, v in _logs(parts, targets).items():
+                    sums[k] = sums.get(k, 0.0) + v / dc.clip_length
+            return total / dc.clip_length, sums
+
+    return _run(model, config, run_dir, main_loss, params, resume, progress, stop_after)
+
+
+def _run(
+    model: Detector,
+    config: ExperimentConfig,
+    run_dir: Path,
+    main_loss: Any,
+    params: list[torch.nn.Parameter],
+    resume: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> dict[str, Any]:
+    summary: dict[str, Any] = {"phases": {}}
+    summary["phases"]["main"] = run_loop(
+        model, config, run_dir, main_loss, params, 0, config.train.steps,
+        resume=resume, progress=progress, phase="main", stop_after=stop_after,
+    )  # fmt: skip
+    return summary
