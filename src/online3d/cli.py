@@ -71,7 +71,13 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    from online3d.demo import DEMO_SEED, ONLINE_CHECKPOINT, SV_CHECKPOINT
+    from online3d.demo import (
+        DEMO_SEED,
+        DET_ONLINE_CHECKPOINT,
+        DET_SV_CHECKPOINT,
+        ONLINE_CHECKPOINT,
+        SV_CHECKPOINT,
+    )
 
     p = sub.add_parser("demo", help="online vs single-view perception of a fresh SynthRooms scene")
     p.add_argument("--out", default="out/demo")
@@ -80,13 +86,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=int, default=None, help="points per frame")
     p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
     p.add_argument("--sv-checkpoint", default=str(SV_CHECKPOINT))
+    p.add_argument("--detector", default=str(DET_ONLINE_CHECKPOINT), help="online detector run")
+    p.add_argument("--sv-detector", default=str(DET_SV_CHECKPOINT), help="FCAF3D-SV run")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    from online3d.demo import ONLINE_CHECKPOINT
+    from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
 
     p = sub.add_parser("run", help="online perception of a recorded sequence (PNG + .rrd)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -94,6 +102,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--input", dest="input", help="any sequence: ScanNet, .sens, 7-Scenes, TUM")
     p.add_argument("--out", default="out/run")
     p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
+    p.add_argument("--detector", default=str(DET_ONLINE_CHECKPOINT), help="detector run")
     p.add_argument("--points", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
     p.add_argument("--device", default="cpu")

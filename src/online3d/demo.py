@@ -20,9 +20,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from online3d.data.classes import SCANNET20
+from online3d.data.classes import SCANNET18, SCANNET20
+from online3d.data.dataset import SceneBoxes
 from online3d.data.frame import Frame
 from online3d.data.preprocess import preprocess_frame
+from online3d.eval.detection import DetectionEvaluator
+from online3d.eval.detection_eval import sequence_boxes
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import voxel_ground_truth
 from online3d.perceiver import OnlinePerceiver
@@ -30,8 +33,12 @@ from online3d.perceiver import OnlinePerceiver
 ASSETS = Path(__file__).resolve().parent / "assets"
 ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online"
 SV_CHECKPOINT = ASSETS / "semseg_synth_sv"
+DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online"
+DET_SV_CHECKPOINT = ASSETS / "det_synth_sv"
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
+DEMO_SPEED = (0.05, 0.2)
+"""Camera metres per frame of the demo stream: keyframe spacing, as the training data."""
 
 
 def observed_ground_truth(
@@ -79,20 +86,49 @@ def stream(
             recorder.log_metric(step, "latency_ms", states[main].latency_ms)
             if step % 5 == 0:
                 s = states[main]
-                recorder.log_scene(step, s.points, s.labels)
+                recorder.log_scene(step, s.points, s.labels if s.labels.min(initial=0) >= 0
+                                   else None, s.colors)  # fmt: skip
+                if len(s.boxes):
+                    keep = s.box_scores >= 0.3
+                    recorder.log_boxes(step, s.boxes[keep], s.box_classes[keep],
+                                       s.box_scores[keep])  # fmt: skip
     return seen, latency
 
 
-def _panels(perceivers: dict[str, OnlinePerceiver], gt: np.ndarray | None, camera: np.ndarray):
+def _panels(
+    perceivers: dict[str, OnlinePerceiver],
+    gt: np.ndarray | None,
+    camera: np.ndarray,
+    gt_boxes: SceneBoxes | None,
+    box_threshold: float,
+):
     from online3d.viz.render import ScenePanel
 
     panels = []
     for name, p in perceivers.items():
-        scene = p.scene()
-        panels.append(ScenePanel(name, scene.points, labels=scene.labels, camera_path=camera))
+        s = p.scene()
+        keep = s.box_scores >= box_threshold
+        labels = s.labels if p.model is not None else None
+        rgb = None if labels is not None else (s.colors * 255).clip(0, 255).astype(np.uint8)
+        panels.append(
+            ScenePanel(
+                name,
+                s.points,
+                labels=labels,
+                colors=rgb,
+                camera_path=camera,
+                boxes=s.boxes[keep] if p.detector is not None else None,
+                box_classes=s.box_classes[keep] if p.detector is not None else None,
+                box_scores=s.box_scores[keep] if p.detector is not None else None,
+            )  # fmt: skip
+        )
     first = next(iter(perceivers.values())).scene()
+    boxes = classes = None
+    if gt_boxes is not None:
+        boxes, classes = gt_boxes.boxes, gt_boxes.classes
     if gt is not None:
-        panels.append(ScenePanel("ground truth", first.points, labels=gt, camera_path=camera))
+        panels.append(ScenePanel("ground truth", first.points, labels=gt, camera_path=camera,
+                                 boxes=boxes, box_classes=classes))  # fmt: skip
     else:
         rgb = (first.colors * 255).clip(0, 255).astype(np.uint8)
         panels.append(ScenePanel("colour", first.points, colors=rgb, camera_path=camera))
@@ -106,8 +142,17 @@ def run_perception(
     title: str,
     progress: bool = True,
     total: int | None = None,
+    scene_boxes: SceneBoxes | None = None,
+    min_box_points: int = 25,
+    show_threshold: float = 0.3,
 ) -> dict[str, Any]:
-    """Stream, score (where labels exist), write ``scene.png``, ``stream.rrd``, ``summary.json``."""
+    """Stream, score (where labels exist), write ``scene.png``, ``stream.rrd``, ``summary.json``.
+
+    Args:
+        scene_boxes: GT boxes of the scene (by instance); with instance labels in the frames,
+            detection is scored against the boxes of the objects the stream observed.
+        show_threshold: boxes with a lower fused score are not drawn (they are scored).
+    """
     from online3d.viz.recording import StreamRecorder
     from online3d.viz.render import render_scene_views
 
@@ -116,30 +161,39 @@ def run_perception(
         seen, latency = stream(perceivers, frames, rec, progress, total)
         main = next(iter(perceivers.values()))
         scene = main.scene()
-        rec.log_scene(len(seen), scene.points, scene.labels)
+        rec.log_scene(len(seen), scene.points, scene.labels if main.model else None, scene.colors)
     if not seen:
         raise SystemExit("no valid frame in the stream: nothing to show")
     summary: dict[str, Any] = {"frames": len(seen), "methods": {}}
     gt = None
-    if all(f.semantic is not None for f in seen):
+    if main.model is not None and all(f.semantic is not None for f in seen):
         gt, _ = observed_ground_truth(main, seen)
+    gt_boxes = None
+    if scene_boxes is not None and all(f.instance is not None for f in seen):
+        inputs = [preprocess_frame(f, main.preprocess) for f in seen]
+        gt_boxes = sequence_boxes(inputs, scene_boxes, min_box_points)
     for name, p in perceivers.items():
         entry: dict[str, Any] = {
             "median_latency_ms": float(np.median(latency[name])),
             "voxels": len(p.fusion),
         }
-        if gt is not None:
+        if gt is not None and p.model is not None:
             g, _ = observed_ground_truth(p, seen)
             cm = ConfusionMatrix(len(SCANNET20))
             cm.update(p.fusion.labels().numpy(), g)
             entry["miou"], entry["macc"] = cm.miou(), cm.macc()
+        if gt_boxes is not None and p.detector is not None:
+            ev = DetectionEvaluator(len(SCANNET18))
+            b = p.boxes
+            ev.add_scene(b.boxes, b.scores, b.classes, torch.from_numpy(gt_boxes.boxes),
+                         torch.from_numpy(gt_boxes.classes))  # fmt: skip
+            res = ev.compute()
+            entry["map25"], entry["map50"] = res["mAP@0.25"], res["mAP@0.5"]
+            entry["boxes"] = int((b.scores >= show_threshold).sum())
         summary["methods"][name] = entry
     camera = np.stack([f.T_wc[:3, 3] for f in seen])
-    texts = []
-    for name, e in summary["methods"].items():
-        iou = f", mIoU {100 * e['miou']:.1f}" if "miou" in e else ""
-        texts.append(f"{name}: {e['median_latency_ms']:.0f} ms/frame{iou}")
-    panels = _panels(perceivers, gt, camera)
+    texts = [_describe(name, e) for name, e in summary["methods"].items()]
+    panels = _panels(perceivers, gt, camera, gt_boxes, show_threshold)
     for panel, text in zip(panels, texts, strict=False):
         panel.text = text
     render_scene_views(panels, out_dir / "scene.png", title=title, view="both")
@@ -147,11 +201,24 @@ def run_perception(
     return summary
 
 
+def _describe(name: str, e: dict[str, Any]) -> str:
+    parts = [f"{name}: {e['median_latency_ms']:.0f} ms/frame"]
+    if "miou" in e:
+        parts.append(f"mIoU {100 * e['miou']:.1f}")
+    if "map25" in e:
+        parts.append(f"mAP@25 {100 * e['map25']:.1f}")
+    return ", ".join(parts)
+
+
 def _print_summary(summary: dict[str, Any], out_dir: Path) -> None:
     print(f"\n{summary['frames']} frames")
     for name, e in summary["methods"].items():
-        iou = f"  mIoU {100 * e['miou']:5.1f}  mAcc {100 * e['macc']:5.1f}" if "miou" in e else ""
-        print(f"  {name:<14} median {e['median_latency_ms']:6.1f} ms/frame{iou}")
+        line = f"  {name:<14} median {e['median_latency_ms']:6.1f} ms/frame"
+        if "miou" in e:
+            line += f"  mIoU {100 * e['miou']:5.1f}  mAcc {100 * e['macc']:5.1f}"
+        if "map25" in e:
+            line += f"  mAP@25 {100 * e['map25']:5.1f}  mAP@50 {100 * e['map50']:5.1f}"
+        print(line)
     print(f"wrote {out_dir / 'scene.png'}, {out_dir / 'stream.rrd'} (open with `rerun`), "
           f"{out_dir / 'summary.json'}")  # fmt: skip
 
@@ -161,18 +228,32 @@ def run_demo_command(args: Any) -> int:
 
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
+    det_online = args.detector if args.detector and Path(args.detector).exists() else None
+    det_sv = args.sv_detector if args.sv_detector and Path(args.sv_detector).exists() else None
     perceivers = {
-        "online": OnlinePerceiver.from_checkpoint(args.checkpoint, args.device, args.points),
+        "online": OnlinePerceiver.from_checkpoint(
+            args.checkpoint, args.device, args.points, detector=det_online
+        ),
         "single-view": OnlinePerceiver.from_checkpoint(
-            args.sv_checkpoint, args.device, args.points
+            args.sv_checkpoint, args.device, args.points, detector=det_sv
         ),
     }
-    scene = SynthScene.sample(args.seed, 0, SynthConfig(frames=args.frames))
-    print(f"demo: SynthRooms scene seed {args.seed} ({scene.room_type}, "
-          f"{len(scene.objects)} objects), {args.frames} frames")  # fmt: skip
+    scene = SynthScene.sample(args.seed, 0, SynthConfig(frames=args.frames, speed=DEMO_SPEED))
+    print(
+        f"demo: SynthRooms scene seed {args.seed} ({scene.room_type}, "
+        f"{len(scene.objects)} objects), {args.frames} frames"
+    )
+    boxes, classes, instances = scene.boxes()
     out = Path(args.out)
-    summary = run_perception(perceivers, scene.frames(), out, f"SynthRooms {scene.name}",
-                             progress=not args.quiet, total=args.frames)  # fmt: skip
+    summary = run_perception(
+        perceivers,
+        scene.frames(),
+        out,
+        f"SynthRooms {scene.name}",
+        progress=not args.quiet,
+        total=args.frames,
+        scene_boxes=SceneBoxes(boxes, classes, instances),
+    )
     summary["seconds"] = time.perf_counter() - t0
     _print_summary(summary, out)
     return 0
@@ -186,8 +267,11 @@ def run_stream_command(args: Any) -> int:
     if args.keyframe_interval > 1:
         kwargs["keyframe_interval"] = args.keyframe_interval
     reader = open_sequence(args.input, **kwargs)
+    det = args.detector if args.detector and Path(args.detector).exists() else None
     perceivers = {
-        "online": OnlinePerceiver.from_checkpoint(args.checkpoint, args.device, args.points)
+        "online": OnlinePerceiver.from_checkpoint(
+            args.checkpoint, args.device, args.points, detector=det
+        )
     }
     out = Path(args.out)
     summary = run_perception(perceivers, reader, out, f"{reader.name}", progress=not args.quiet,
