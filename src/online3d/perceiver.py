@@ -127,11 +127,9 @@ class OnlinePerceiver:
             cfg = cfg or det_cfg
         if cfg is None:
             raise ValueError("from_checkpoint: give a segmenter run, a detector run or both")
-        pre = PreprocessConfig(
-            num_points=num_points or cfg.data.test.num_points,
-            min_depth=cfg.data.test.min_depth,
-            max_depth=cfg.data.test.max_depth,
-        )
+        from online3d.eval.sequences import eval_preprocess
+
+        pre = eval_preprocess(cfg.data.test, num_points)
         return cls(model, pre, device, detector=det)
 
     def reset(self) -> None:

@@ -147,9 +147,10 @@ def format_benchmark(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_benchmark_command(args: Any) -> int:
+def parse_methods(specs: list[str]) -> list[Method]:
+    """``NAME:KIND=RUN_DIR`` strings (KIND offline, sv or online) as :class:`Method` rows."""
     methods = []
-    for spec in args.method:
+    for spec in specs:
         try:
             head, run = spec.split("=", 1)
             name, kind = head.rsplit(":", 1)
@@ -160,6 +161,13 @@ def run_benchmark_command(args: Any) -> int:
         if kind not in ("offline", "sv", "online"):
             raise SystemExit(f"--method {spec!r}: KIND must be offline, sv or online")
         methods.append(Method(name, run, kind))
+    if not methods:
+        raise SystemExit("online3d benchmark: give at least one --method NAME:KIND=RUN_DIR")
+    return methods
+
+
+def run_benchmark_command(args: Any) -> int:
+    methods = parse_methods(args.method)
     torch.set_num_threads(args.threads)
     pre = PreprocessConfig(num_points=args.points)
     result = run_benchmark(methods, args.data, pre, args.max_scenes, args.keyframe_interval,

@@ -23,7 +23,7 @@ from online3d.data.classes import SCANNET18
 from online3d.data.dataset import list_scenes, load_scene_boxes
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.readers import ScanNetExportReader
-from online3d.eval.benchmark import SETTINGS, Method
+from online3d.eval.benchmark import SETTINGS, Method, parse_methods
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import (
     json_safe,
@@ -34,25 +34,6 @@ from online3d.eval.detection_eval import (
     sequence_boxes,
 )
 from online3d.eval.sequences import preprocess_all, split_sequences
-
-
-def parse_methods(specs: list[str]) -> list[Method]:
-    """``NAME:KIND=RUN_DIR`` strings (KIND offline, sv or online) as :class:`Method` rows."""
-    methods = []
-    for spec in specs:
-        try:
-            head, run = spec.split("=", 1)
-            name, kind = head.rsplit(":", 1)
-        except ValueError:
-            raise SystemExit(
-                f"--method {spec!r}: expected NAME:KIND=RUN_DIR with KIND offline, sv or online"
-            ) from None
-        if kind not in ("offline", "sv", "online"):
-            raise SystemExit(f"--method {spec!r}: KIND must be offline, sv or online")
-        methods.append(Method(name, run, kind))
-    if not methods:
-        raise SystemExit("online3d benchmark: give at least one --method NAME:KIND=RUN_DIR")
-    return methods
 
 
 def _load_models(methods: list[Method], device: str) -> tuple[dict[str, Any], int]:

@@ -29,7 +29,7 @@ from online3d.data.dataset import SceneBoxes, list_scenes, load_scene_boxes
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.detection import DetectionEvaluator
-from online3d.eval.sequences import preprocess_all
+from online3d.eval.sequences import eval_preprocess, preprocess_all
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
@@ -297,11 +297,7 @@ def run_eval_detection_command(args: Any) -> int:
     torch.set_num_threads(cfg.train.num_threads)
     root = args.data or cfg.data.val_root
     scenes = list_scenes(root, args.max_scenes or cfg.train.eval_scenes)
-    pre = PreprocessConfig(
-        num_points=args.points or cfg.data.test.num_points,
-        min_depth=cfg.data.test.min_depth,
-        max_depth=cfg.data.test.max_depth,
-    )
+    pre = eval_preprocess(cfg.data.test, args.points)
     res = evaluate_detector(
         model, scenes, pre, cfg.data.keyframe_interval, cfg.data.label_map,
         cfg.data.min_box_points, detector_mode(model, cfg), device=args.device,

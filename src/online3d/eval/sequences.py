@@ -123,6 +123,15 @@ def score_fusion(
     return SequenceResult(pred.numpy(), gt.numpy(), latencies or [])
 
 
+def eval_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
+    """A run's evaluation sampling, optionally with another number of points per frame."""
+    return PreprocessConfig(
+        num_points=num_points or config.num_points,
+        min_depth=config.min_depth,
+        max_depth=config.max_depth,
+    )
+
+
 def preprocess_all(frames: Iterable[Frame], config: PreprocessConfig) -> list[FrameInput]:
     """Deterministic preprocessing of evaluation frames (the one preprocessing path)."""
     return [preprocess_frame(f, config, None) for f in frames]
