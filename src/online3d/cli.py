@@ -110,6 +110,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="compact copy of a run (config + fp16 weights) to ship")
+    p.add_argument("run", help="run folder")
+    p.add_argument("dest", help="destination folder")
+    p.add_argument("--full-precision", action="store_true", help="keep float32 weights")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="online3d", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -119,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_benchmark(sub)
     _add_demo(sub)
     _add_run(sub)
+    _add_export(sub)
     return parser
 
 
@@ -156,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         from online3d.demo import run_demo_command
 
         return run_demo_command(args)
+    if args.command == "export":
+        from online3d.train.export import run_export_command
+
+        return run_export_command(args)
     if args.command == "run":
         from online3d.demo import run_stream_command
 

@@ -73,3 +73,27 @@ def test_sv_checkpoint_loads_into_online_model_after_move(tmp_path):
         load_weights(online, moved / "model.safetensors")
     with pytest.raises(CheckpointError, match="not a checkpoint"):
         resolve_run(tmp_path)
+
+
+def test_export_halves_weights_and_keeps_outputs(tmp_path):
+    from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
+    from online3d.data.synth.generate import SynthConfig, SynthScene
+    from online3d.eval.evaluate import load_segmenter
+    from online3d.train.export import export_run
+
+    cfg = load_experiment(CONFIGS[0].parent / "semseg_synth_sv.json")
+    torch.manual_seed(0)
+    model = build_segmenter(cfg.model, aux_head=True).eval()
+    save_run(tmp_path / "run", model, cfg)
+    export_run(tmp_path / "run", tmp_path / "small")
+    full = (tmp_path / "run" / "model.safetensors").stat().st_size
+    half = (tmp_path / "small" / "model.safetensors").stat().st_size
+    assert half < 0.55 * full
+    small, _ = load_segmenter(tmp_path / "small")
+    frame = next(SynthScene.sample(1, 0, SynthConfig(frames=1, width=96, height=72)).frames())
+    batch = collate([preprocess_frame(frame, PreprocessConfig(num_points=2000))])
+    ref, _ = load_segmenter(tmp_path / "run")
+    with torch.no_grad():
+        a, b = ref(batch).logits.softmax(1), small(batch).logits.softmax(1)
+    assert (a - b).abs().max() < 2e-2
+    assert (a.argmax(1) == b.argmax(1)).float().mean() > 0.97
