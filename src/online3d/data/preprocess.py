@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from PIL import Image
 
 from online3d.data.frame import Frame
 
@@ -26,11 +27,16 @@ class PreprocessConfig:
             frames with fewer valid pixels keep all of them.
         min_depth: metres; closer measurements are dropped.
         max_depth: metres; farther measurements are dropped.
+        image_size: optional (W, H): the colour image is resized to this size for the image
+            model (and ``K`` scaled with it), so a camera of another resolution than the
+            training data shows objects at the scale the model learnt. Points are always
+            lifted from the full-resolution depth.
     """
 
     num_points: int = 5000
     min_depth: float = 0.1
     max_depth: float = 8.0
+    image_size: tuple[int, int] | None = None
 
 
 @dataclass
@@ -40,9 +46,9 @@ class FrameInput:
     Attributes:
         points: (N, 3) float32 world metres.
         colors: (N, 3) float32 RGB in [0, 1] of each point.
-        pixels: (N, 2) float32 (u, v) pixel of each point in the frame's image.
-        image: (H, W, 3) uint8 RGB.
-        K: (3, 3) float32 intrinsics; T_wc: (4, 4) float32 camera-to-world.
+        pixels: (N, 2) float32 (u, v) pixel of each point in the frame's full-size image.
+        image: (H, W, 3) uint8 RGB given to the image model (resized if ``image_size``).
+        K: (3, 3) float32 intrinsics of ``image``; T_wc: (4, 4) float32 camera-to-world.
         labels: (N,) int64 SCANNET20 index / IGNORE_LABEL, or None without ground truth.
         instances: (N,) int64 instance id (0 = none), or None.
         index: frame index; source: frame source (scene).
@@ -89,6 +95,17 @@ def preprocess_frame(
     cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
     world = cam @ T[:3, :3].T + T[:3, 3]
     colors = frame.rgb.reshape(-1, 3)[flat].astype(np.float32) / 255.0
+    image, K_img = frame.rgb, K
+    if config.image_size is not None and tuple(config.image_size) != (frame.width, frame.height):
+        w, h = config.image_size
+        image = np.asarray(Image.fromarray(frame.rgb).resize((w, h), Image.BILINEAR))
+        sx, sy = w / frame.width, h / frame.height
+        K_img = K.copy()
+        K_img[0] *= sx
+        K_img[1] *= sy
+        # pixel centres: u' + 0.5 = sx (u + 0.5)
+        K_img[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
+        K_img[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
     labels = None if frame.semantic is None else torch.from_numpy(frame.semantic.reshape(-1)[flat])
     instances = (
         None
@@ -99,8 +116,8 @@ def preprocess_frame(
         points=torch.from_numpy(world.astype(np.float32)),
         colors=torch.from_numpy(colors),
         pixels=torch.from_numpy(np.stack([u, v], axis=1).astype(np.float32)),
-        image=torch.tensor(frame.rgb),
-        K=torch.from_numpy(K.astype(np.float32)),
+        image=torch.tensor(image),
+        K=torch.from_numpy(K_img.astype(np.float32)),
         T_wc=torch.from_numpy(T.astype(np.float32)),
         labels=labels,
         instances=instances,

@@ -9,6 +9,7 @@ ground-truth label of its points; unlabelled voxels are ignored.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -125,11 +126,7 @@ def score_fusion(
 
 def eval_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
     """A run's evaluation sampling, optionally with another number of points per frame."""
-    return PreprocessConfig(
-        num_points=num_points or config.num_points,
-        min_depth=config.min_depth,
-        max_depth=config.max_depth,
-    )
+    return dataclasses.replace(config, num_points=num_points or config.num_points)
 
 
 def preprocess_all(frames: Iterable[Frame], config: PreprocessConfig) -> list[FrameInput]:
