@@ -7,6 +7,7 @@ that the sub-command imports lazily (so ``online3d --help`` stays fast).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -131,7 +132,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a sub-command. Errors about the user's input (files, configs, checkpoints, frames)
+    end the program with their message; set ``ONLINE3D_DEBUG=1`` for the traceback."""
     args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        if os.environ.get("ONLINE3D_DEBUG"):
+            raise
+        raise SystemExit(f"online3d {args.command}: {e}") from e
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "synth":
         from online3d.data.synth.generate import run_synth_command
 

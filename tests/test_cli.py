@@ -1,0 +1,49 @@
+"""The command line end to end with the shipped checkpoints: demo and run on the real fixture."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from online3d.cli import main
+from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
+
+REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "slambook_dining"
+
+
+def test_shipped_checkpoints_exist():
+    for run in (ONLINE_CHECKPOINT, DET_ONLINE_CHECKPOINT):
+        assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
+
+
+def test_run_on_the_real_fixture_writes_png_and_recording(tmp_path):
+    out = tmp_path / "real"
+    assert main(["run", "--scannet", str(REAL), "--out", str(out), "--points", "4000",
+                 "--quiet"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 5
+    online = summary["methods"]["online"]
+    assert online["voxels"] > 1000 and online["median_latency_ms"] > 0
+    assert (out / "scene.png").stat().st_size > 10_000
+    assert (out / "stream.rrd").read_bytes()[:4] == b"RRF2"
+
+
+def test_demo_scores_online_and_single_view(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--frames", "4", "--points", "3000", "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for name in ("online", "single-view"):
+        m = summary["methods"][name]
+        assert 0.0 <= m["miou"] <= 1.0 and "map25" in m
+    assert (out / "scene.png").is_file() and (out / "stream.rrd").is_file()
+
+
+def test_bad_arguments_say_what_is_wrong(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["benchmark", "--data", str(tmp_path), "--method", "no-kind-here"])
+    assert "NAME:KIND=RUN_DIR" in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(tmp_path)])
+    assert "not a checkpoint" in str(e.value.code)
