@@ -141,7 +141,7 @@ def format_benchmark(result: dict[str, Any]) -> str:
     head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
     lines = [head, "-" * len(head)]
     for name, per in result["results"].items():
-        cells = [f"{100 * per[c]['miou']:.1f} / {100 * per[c]['macc']:.1f}" for c in cols]
+        cells = [f"{100 * per[c]['mIoU']:.1f} / {100 * per[c]['mAcc']:.1f}" for c in cols]
         lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
     lines.append("(mIoU / mAcc, %)")
     return "\n".join(lines)
@@ -183,7 +183,7 @@ def run_benchmark_command(args: Any) -> int:
     plot_benchmark(
         {
             "columns": result["columns"],
-            "rows": {n: [100 * p[c]["miou"] for c in result["columns"]]
+            "rows": {n: [100 * p[c]["mIoU"] for c in result["columns"]]
                      for n, p in result["results"].items()},
             "metric": "mIoU (%)",
         },
