@@ -163,6 +163,8 @@ class TrainConfig:
         freeze_image: keep the image model fixed after pre-training (paper: yes).
         aux_2d_weight: weight of the 2D auxiliary loss while the image model trains.
         init_from: checkpoint to start from (stage 2: the stage-1 checkpoint).
+        adapter_lr_scale: the adapters' learning rate relative to ``lr`` (stage 2: the
+            zero-initialised adapters must move further than the pre-trained weights).
     """
 
     stage: int = 1
@@ -177,6 +179,7 @@ class TrainConfig:
     freeze_image: bool = True
     aux_2d_weight: float = 0.0
     init_from: str | None = None
+    adapter_lr_scale: float = 1.0
     class_weights: bool = True
     grad_clip: float = 10.0
     seed: int = 0

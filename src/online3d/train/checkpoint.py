@@ -121,11 +121,7 @@ def load_weights(
     except Exception as e:  # safetensors raises several types for broken files
         raise CheckpointError(f"{path}: cannot read weights ({e})") from e
     own = model.state_dict().keys()
-    state = {
-        k: v
-        for k, v in state.items()
-        if k in own or not k.startswith(TRAINING_ONLY_PREFIXES)
-    }
+    state = {k: v for k, v in state.items() if k in own or not k.startswith(TRAINING_ONLY_PREFIXES)}
     result = model.load_state_dict(state, strict=False)
     bad_missing = [
         k

@@ -39,7 +39,7 @@ from online3d.data.preprocess import FrameInput, collate
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
-from online3d.train.loop import run_loop
+from online3d.train.loop import param_groups, run_loop
 from online3d.train.semseg import _freeze, random_world_transform, scene_crop, transform_frames
 
 Targets = tuple[torch.Tensor, torch.Tensor]
@@ -182,7 +182,7 @@ def train_detection(
     frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
     if frozen_image:
         _freeze(model.image_net)
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = param_groups(model, tc)
 
     def keep_frozen_eval() -> None:
         if frozen_image:

@@ -22,15 +22,41 @@ from online3d.train.checkpoint import load_train_state, save_run
 StepLoss = Callable[[int], tuple[torch.Tensor, dict[str, float]]]
 
 
+ParamGroups = list[dict[str, Any]]
+
+
+def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> ParamGroups:
+    """The trainable parameters in two groups: the adapters (``adapters.*``), whose learning
+    rate is ``cfg.adapter_lr_scale`` times ``cfg.lr`` (they start from zero and must move
+    further than the pre-trained weights), and everything else at ``cfg.lr``."""
+    adapters, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (adapters if name.startswith("adapters.") else rest).append(p)
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if adapters:
+        groups.append({"params": adapters, "lr_scale": cfg.adapter_lr_scale})
+    return [g for g in groups if g["params"]]
+
+
 def make_optimizer(
-    params: list[torch.nn.Parameter], cfg: TrainConfig, total_steps: int
+    params: list[torch.nn.Parameter] | ParamGroups, cfg: TrainConfig, total_steps: int
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
-    """AdamW + OneCycle (semseg stage 1, as the paper) or step decay (stage 2 / detection)."""
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    """AdamW + OneCycle (semseg stage 1, as the paper) or step decay (stage 2 / detection).
+
+    ``params`` is a list of parameters or of groups ``{"params": [...], "lr_scale": s}``.
+    """
+    groups = params if params and isinstance(params[0], dict) else [{"params": params}]
+    groups = [
+        {"params": g["params"], "lr": cfg.lr * g.get("lr_scale", 1.0)}
+        for g in groups  # type: ignore[union-attr]
+    ]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.scheduler == "onecycle":
         sched: torch.optim.lr_scheduler.LRScheduler = torch.optim.lr_scheduler.OneCycleLR(
-            opt, max_lr=cfg.lr, total_steps=max(total_steps, 20), pct_start=0.1
-        )
+            opt, max_lr=[g["lr"] for g in groups], total_steps=max(total_steps, 20),
+            pct_start=0.1,
+        )  # fmt: skip
     elif cfg.scheduler == "step":
         milestones = sorted({max(1, int(round(m * total_steps))) for m in cfg.milestones})
         sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones, gamma=cfg.gamma)
@@ -48,7 +74,7 @@ def run_loop(
     config: ExperimentConfig,
     run_dir: Path,
     step_loss: StepLoss,
-    params: list[torch.nn.Parameter],
+    params: list[torch.nn.Parameter] | ParamGroups,
     first_step: int = 0,
     total_steps: int | None = None,
     resume: bool = False,
@@ -63,7 +89,8 @@ def run_loop(
         config: the experiment (saved beside the weights).
         run_dir: the run folder.
         step_loss: returns the loss of step ``s`` (the model is in train mode).
-        params: the trainable parameters of this phase.
+        params: the trainable parameters of this phase (or groups, see
+            :func:`param_groups`).
         first_step / total_steps: the phase covers this step range of the run.
         resume: continue from ``run_dir``'s train state when it belongs to this phase.
         phase: name stored with the state (a run can have an image pre-training phase).
@@ -76,6 +103,7 @@ def run_loop(
     cfg = config.train
     total = cfg.steps if total_steps is None else total_steps
     opt, sched = make_optimizer(params, cfg, total - first_step)
+    flat = [p for g in opt.param_groups for p in g["params"]]
     step = first_step
     phases_done: list[str] = []
     prev = load_train_state(run_dir) if resume else None
@@ -125,7 +153,7 @@ def run_loop(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(flat, cfg.grad_clip)
         opt.step()
         sched.step()
         step += 1

@@ -27,7 +27,7 @@ from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import project_to_pixels, sample_image_features
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
-from online3d.train.loop import run_loop
+from online3d.train.loop import param_groups, run_loop
 
 
 def random_world_transform(rng: np.random.Generator, right_angles: bool = False) -> torch.Tensor:
@@ -217,7 +217,7 @@ def train_semseg(
     if frozen_image:
         _freeze(model.image_net)
         _freeze(model.aux_head)
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = param_groups(model, tc)
     aux_w = tc.aux_2d_weight if (model.aux_head is not None and not frozen_image) else 0.0
 
     def keep_frozen_eval() -> None:
