@@ -1,16 +1,20 @@
 """Per-frame latency: the online step vs the single-view step vs offline re-processing.
 
 After k = 10, 50, 200 keyframes of one SynthRooms stream, time
-- the online segmenter's step (memory holding the k-1 previous frames),
-- the single-view segmenter's step (one frame, no memory),
+- the online model's step (memory holding the k-1 previous frames),
+- the single-view model's step (one frame, no memory),
 - offline re-processing: the point-only model run on everything seen so far (k frames),
 as medians over a few repeats, in one run (ratios are what to compare on a shared machine).
-Also times MkNet-SV at 5k and 20k points per frame (issue 3's figure).
+Also times the single-view model at 5k and 20k points per frame.
 
-    .venv/bin/python benchmarks/bench_semseg_latency.py [--online RUN --sv RUN --offline RUN]
+    .venv/bin/python benchmarks/bench_latency.py --task semseg --online runs/semseg_synth_online \
+        --sv runs/semseg_synth_sv --offline runs/semseg_synth_offline
+    .venv/bin/python benchmarks/bench_latency.py --task detection \
+        --online runs/det_synth_online --sv runs/det_synth_sv --offline runs/det_synth_offline
 
-Without run folders the configs' untrained models are timed (latency does not depend on the
-weights of a segmenter). Prints a table, writes benchmarks/results/bench_semseg_latency.json.
+Without run folders the configs' untrained models are timed (a segmenter's latency does not
+depend on its weights; a detector's pruning does, so pass trained runs for detection).
+Prints a table, writes benchmarks/results/bench_latency_<task>.json.
 """
 
 from __future__ import annotations
@@ -27,16 +31,30 @@ import torch
 from online3d.config import load_experiment
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene
+from online3d.eval.detection_eval import load_detector
 from online3d.eval.evaluate import load_segmenter
 from online3d.models.perception.build import build_segmenter
+from online3d.models.perception.build_detector import build_detector
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def model_from(run: str | None, config: str):
+def model_from(task: str, run: str | None, kind: str):
+    """A trained run, or the untrained model of ``configs/<task>_synth_<kind>.json``."""
+    prefix = "semseg" if task == "semseg" else "det"
     if run:
-        return load_segmenter(run)[0]
-    return build_segmenter(load_experiment(ROOT / "configs" / config).model).eval()
+        return (load_segmenter if task == "semseg" else load_detector)(run)[0]
+    cfg = load_experiment(ROOT / "configs" / f"{prefix}_synth_{kind}.json")
+    if task == "semseg":
+        return build_segmenter(cfg.model).eval()
+    return build_detector(cfg.detector).eval()
+
+
+def step_fn(task: str, model):
+    """One full step: forward (+ box decoding for detectors)."""
+    if task == "semseg":
+        return lambda b, state=None: model(b, state)
+    return lambda b, state=None: model.predict(model(b, state))
 
 
 def timed(fn, repeats: int) -> float:
@@ -50,6 +68,7 @@ def timed(fn, repeats: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", choices=["semseg", "detection"], default="semseg")
     ap.add_argument("--online")
     ap.add_argument("--sv")
     ap.add_argument("--offline")
@@ -57,12 +76,13 @@ def main() -> None:
     ap.add_argument("--keyframes", type=int, nargs="+", default=[10, 50, 200])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_semseg_latency.json"))
+    ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    online = model_from(args.online, "semseg_synth_online.json")
-    sv = model_from(args.sv, "semseg_synth_sv.json")
-    offline = model_from(args.offline, "semseg_synth_offline.json")
+    t = args.task
+    online_model = model_from(t, args.online, "online")
+    online, sv = step_fn(t, online_model), step_fn(t, model_from(t, args.sv, "sv"))
+    offline = step_fn(t, model_from(t, args.offline, "offline"))
     kmax = max(args.keyframes) + args.repeats
     scene = SynthScene.sample(3, 0, SynthConfig(frames=kmax, speed=(0.05, 0.2)))
     pre = PreprocessConfig(num_points=args.points)
@@ -72,8 +92,8 @@ def main() -> None:
         for n in (5000, 20000):
             b = collate([preprocess_frame(next(scene.frames()), PreprocessConfig(num_points=n))])
             sv(b)  # warm-up
-            rows.append({"what": f"MkNet-SV step, {n} points", "ms": timed(lambda b=b: sv(b), 5)})
-        state = online.new_state()
+            rows.append({"what": f"SV step, {n} points", "ms": timed(lambda b=b: sv(b), 5)})
+        state = online_model.new_state()
         done = 0
         results = {}
         for k in sorted(args.keyframes):
@@ -112,10 +132,10 @@ def main() -> None:
     for k, r in results.items():
         print(f"{k:>10}{r['online_ms']:>12.1f}{r['sv_ms']:>10.1f}{r['offline_ms']:>12.1f}"
               f"{r['online_over_sv']:>11.2f}{r['offline_over_online']:>16.2f}")  # fmt: skip
-    out = Path(args.out)
+    out = Path(args.out or ROOT / f"benchmarks/results/bench_latency_{t}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
-        "benchmark": "semseg_latency", "points": args.points, "threads": args.threads,
+        "benchmark": f"latency_{t}", "points": args.points, "threads": args.threads,
         "sv_steps": rows, "keyframes": {str(k): v for k, v in results.items()},
         "checkpoints": {"online": args.online, "sv": args.sv, "offline": args.offline},
         "machine": platform.platform(), "cpu_threads": torch.get_num_threads(),
