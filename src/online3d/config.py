@@ -131,6 +131,9 @@ class DataConfig:
         max_scenes: optional cap on the scenes used (quick runs).
         offline_points / offline_crop: stage 0 (offline model on reconstructed scenes):
             points per training sample, drawn from a square crop of this side (metres).
+        offline_source: stage 0 training clouds: "reconstructed" (the scene's frames
+            back-projected with the ``test`` sampling and thinned to ``offline_voxel``, as
+            the paper) or "mesh" (the scene's ground-truth cloud).
         min_box_points: detection: an object is "observed" by a frame (and its full GT box a
             target) when at least this many of the frame's sampled points belong to it.
     """
@@ -146,6 +149,8 @@ class DataConfig:
     max_scenes: int | None = None
     offline_points: int = 40000
     offline_crop: float = 4.0
+    offline_source: str = "reconstructed"
+    offline_voxel: float = 0.02
     min_box_points: int = 25
 
 

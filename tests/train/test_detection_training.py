@@ -175,19 +175,14 @@ def test_background_only_frames_train_and_bad_configs_are_refused(
         train_detection(replace(cfg, task="semseg"), tmp_path / "z", progress=False)
 
 
+@pytest.mark.parametrize("source", ["reconstructed", "mesh"])
 def test_stage0_trains_the_point_only_model_on_scene_crops(
-    data_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    data_root: Path, tmp_path: Path, source: str
 ) -> None:
-    import online3d.train.detection as td
-    from online3d.data.synth import load_synth_scene
-
-    # the SynthRooms scene cloud loader, whatever dataset.load_scene_ground_truth imports
-    monkeypatch.setattr(
-        td, "load_scene_ground_truth", lambda d, label_map=None: load_synth_scene(d)
-    )
     cfg = _config(data_root, stage=0, steps=3, batch_size=2)
     cfg = replace(cfg, detector=replace(cfg.detector, image=None),
-                  data=replace(cfg.data, offline_points=3000, offline_crop=3.0))  # fmt: skip
+                  data=replace(cfg.data, offline_points=3000, offline_crop=3.0,
+                                    offline_source=source))  # fmt: skip
     train_detection(cfg, tmp_path / "off", progress=False)
     logs = [json.loads(x) for x in (tmp_path / "off" / "log.jsonl").read_text().splitlines()]
     assert len(logs) == 3 and all(math.isfinite(e["loss"]) for e in logs)

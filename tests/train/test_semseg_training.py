@@ -117,3 +117,21 @@ def test_stage2_from_stage1_freezes_image_and_trains_adapters(data_root, tmp_pat
     adapter_gain = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
     assert adapter_gain and any(after[k].abs().sum() > 0 for k in adapter_gain)
     assert all(torch.isfinite(torch.tensor(r[2])) for r in losses_of(online))
+
+
+def test_stage0_trains_the_point_only_model_on_reconstructed_crops(data_root, tmp_path):
+    cfg = experiment(data_root, "off", stage=0, steps=3)
+    cfg = ExperimentConfig(
+        name=cfg.name, model=SegmenterConfig(voxel_size=MODEL.voxel_size, image=None, point=POINT),
+        data=DataConfig(**{**cfg.data.__dict__, "offline_points": 2000, "offline_crop": 3.0}),
+        train=cfg.train,
+    )  # fmt: skip
+    assert cfg.data.offline_source == "reconstructed"
+    train_semseg(cfg, tmp_path / "off", progress=False)
+    logs = [json.loads(x) for x in (tmp_path / "off" / "log.jsonl").read_text().splitlines()]
+    assert len(logs) == 3 and all(torch.isfinite(torch.tensor(e["loss"])) for e in logs)
+    weights = load_file(str(tmp_path / "off" / "model.safetensors"))
+    assert weights and not any(k.startswith(("image_net.", "fusion")) for k in weights)
+    with pytest.raises(ValueError, match="point-only"):
+        train_semseg(experiment(data_root, "bad", stage=0, steps=1), tmp_path / "bad",
+                     progress=False)  # fmt: skip

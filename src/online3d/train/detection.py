@@ -4,7 +4,7 @@ and 2 (clips with memory-based adapters).
 The shape follows :mod:`online3d.train.semseg`:
 
 - stage 0: the point-only detector (``detector.image`` null) on square crops of the
-  reconstructed scene point clouds (``load_scene_ground_truth``); targets are the full boxes of
+  reconstructed scene point clouds (``offline_training_scenes``); targets are the full boxes of
   the instances with at least ``data.min_box_points`` points in the crop;
 - stage 1: random single keyframes, ``train.batch_size`` per step; a frame's targets are the
   full (amodal) scene boxes of the objects it observes (>= ``min_box_points`` sampled points);
@@ -33,9 +33,9 @@ from online3d.data.dataset import (
     SceneFrames,
     list_scenes,
     load_scene_boxes,
-    load_scene_ground_truth,
 )
 from online3d.data.preprocess import FrameInput, collate
+from online3d.data.reconstruct import offline_training_scenes
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
@@ -189,7 +189,10 @@ def train_detection(
             _freeze(model.image_net)
 
     if tc.stage == 0:
-        gts = [load_scene_ground_truth(s, dc.label_map) for s in scenes]
+        gts = offline_training_scenes(
+            scenes, dc.offline_source, dc.test, dc.offline_voxel, dc.keyframe_interval,
+            dc.label_map, progress,
+        )  # fmt: skip
         gt_boxes = [
             SceneBoxes(g.boxes.astype(np.float32), g.box_classes.astype(np.int64),
                        g.box_instances.astype(np.int64))

@@ -20,8 +20,9 @@ import torch.nn.functional as F
 
 from online3d.config import ExperimentConfig
 from online3d.data.classes import SCANNET20
-from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes, load_scene_ground_truth
+from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes
 from online3d.data.preprocess import Batch, FrameInput, collate
+from online3d.data.reconstruct import offline_training_scenes
 from online3d.data.scene import SceneGroundTruth
 from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
@@ -226,7 +227,10 @@ def train_semseg(
             _freeze(model.aux_head)
 
     if tc.stage == 0:
-        scene_sets = [load_scene_ground_truth(s, dc.label_map) for s in frames_scenes]
+        scene_sets = offline_training_scenes(
+            frames_scenes, dc.offline_source, dc.test, dc.offline_voxel, dc.keyframe_interval,
+            dc.label_map, progress,
+        )  # fmt: skip
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             rng = np.random.default_rng([tc.seed, 4, step])
