@@ -66,6 +66,10 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
     p.add_argument("--out", default=None, help="default benchmarks/results/online_<task>")
+    p.add_argument(
+        "--append", action="store_true",
+        help="add these rows to the table already at --out (same scenes and points)",
+    )  # fmt: skip
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")

@@ -191,7 +191,7 @@ def test_benchmark_command_writes_json_and_plots(
     ns = argparse.Namespace(
         data=str(scene), method=["SV+fusion:sv=sv", "online:online=online"], points=400,
         max_scenes=None, keyframe_interval=2, out=str(tmp_path / "res" / "det"), device="cpu",
-        threads=1, quiet=True,
+        threads=1, quiet=True, append=False,
     )  # fmt: skip
     assert bench.run_detection_benchmark_command(ns) == 0
     text = (tmp_path / "res" / "det.json").read_text()
@@ -201,6 +201,11 @@ def test_benchmark_command_writes_json_and_plots(
     assert data["results"]["online"]["len 5"]["mAP@0.5"] == 1.0
     assert (tmp_path / "res" / "det.png").stat().st_size > 1000
     assert (tmp_path / "res" / "det_map50.png").stat().st_size > 1000
+    ns.method, ns.append = ["again:sv=sv"], True  # a row added to the saved table (with nulls)
+    assert bench.run_detection_benchmark_command(ns) == 0
+    data = json.loads((tmp_path / "res" / "det.json").read_text())
+    assert list(data["results"]) == ["SV+fusion", "online", "again"]
+    assert data["results"]["again"] == data["results"]["SV+fusion"]
     with pytest.raises(SystemExit, match="KIND"):
         bench.parse_methods(["a:fast=run"])
 

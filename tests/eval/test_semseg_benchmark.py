@@ -61,7 +61,7 @@ def test_oracle_scores_one_and_a_wrong_model_less(root, monkeypatch, tmp_path):
     args = argparse.Namespace(
         method=["Oracle:online=good", "Oracle-SV:sv=sv", "Noisy:sv=bad"], data=str(root),
         points=800, max_scenes=None, keyframe_interval=1, out=str(tmp_path / "b"),
-        device="cpu", threads=1, quiet=True,
+        device="cpu", threads=1, quiet=True, append=False,
     )  # fmt: skip
     assert bench.run_benchmark_command(args) == 0
     res = json.loads((tmp_path / "b.json").read_text())
@@ -72,3 +72,27 @@ def test_oracle_scores_one_and_a_wrong_model_less(root, monkeypatch, tmp_path):
         assert res["results"]["Noisy"][col]["mIoU"] < 0.9
     assert (tmp_path / "b.png").stat().st_size > 0
     assert "Oracle" in res["table"]
+
+
+def test_append_adds_rows_and_refuses_another_protocol(root, monkeypatch, tmp_path):
+    models = {"sv": Oracle(False), "bad": Oracle(False, noise=True)}
+    monkeypatch.setattr(bench, "load_segmenter", lambda run, device="cpu": (models[run], None))
+
+    def run(methods, points=800, append=True):
+        args = argparse.Namespace(
+            method=methods, data=str(root), points=points, max_scenes=None, keyframe_interval=1,
+            out=str(tmp_path / "b"), device="cpu", threads=1, quiet=True, append=append,
+        )  # fmt: skip
+        assert bench.run_benchmark_command(args) == 0
+        return json.loads((tmp_path / "b.json").read_text())
+
+    run(["A:sv=sv", "B:sv=bad"], append=False)
+    res = run(["B:sv=sv", "C:sv=bad"])
+    assert list(res["results"]) == ["A", "B", "C"]
+    col = res["columns"][0]
+    assert res["results"]["B"][col]["mIoU"] == pytest.approx(1.0)  # replaced by the new row
+    assert res["results"]["C"][col]["mIoU"] < 0.9
+    assert all(n in res["table"] for n in "ABC")
+    with pytest.raises(SystemExit, match="num_points"):
+        run(["D:sv=sv"], points=500)
+    assert list(json.loads((tmp_path / "b.json").read_text())["results"]) == ["A", "B", "C"]

@@ -147,6 +147,44 @@ def format_benchmark(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def merge_results(old: dict[str, Any], new: dict[str, Any], where: str) -> dict[str, Any]:
+    """Rows of ``new`` added to an earlier result ``old`` (``--append``).
+
+    Both must come from the same protocol: task, scenes, points per frame and columns. A row
+    of ``new`` with the name of an old row replaces it.
+
+    Raises:
+        SystemExit: the two results are not comparable (the message says which field).
+    """
+    for key in ("task", "scenes", "num_points", "columns"):
+        if old.get(key) != new.get(key):
+            raise SystemExit(
+                f"--append: {where} has {key}={old.get(key)!r}, this run {new.get(key)!r}; "
+                "rows measured differently cannot share a table (use another --out)"
+            )
+    merged = dict(new)
+    names = [m["name"] for m in new["methods"]]
+    merged["methods"] = [m for m in old["methods"] if m["name"] not in names] + new["methods"]
+    results = {n: r for n, r in old["results"].items() if n not in names}
+    results.update(new["results"])
+    merged["results"] = {m["name"]: results[m["name"]] for m in merged["methods"]}
+    merged["seconds"] = float(old.get("seconds", 0.0)) + float(new["seconds"])
+    if "sequences" in old:
+        merged["sequences"] = old["sequences"]
+    return merged
+
+
+def load_for_append(out: Path) -> dict[str, Any] | None:
+    """The earlier result at ``out`` (``.json``), or ``None`` when there is none yet."""
+    path = out.with_suffix(".json")
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--append: {path} is not valid JSON ({e}); move it away") from None
+
+
 def parse_methods(specs: list[str]) -> list[Method]:
     """``NAME:KIND=RUN_DIR`` strings (KIND offline, sv or online) as :class:`Method` rows."""
     methods = []
@@ -170,11 +208,14 @@ def run_benchmark_command(args: Any) -> int:
     methods = parse_methods(args.method)
     torch.set_num_threads(args.threads)
     pre = PreprocessConfig(num_points=args.points)
+    out = Path(args.out)
+    earlier = load_for_append(out) if args.append else None
     result = run_benchmark(methods, args.data, pre, args.max_scenes, args.keyframe_interval,
                            args.device, progress=not args.quiet)  # fmt: skip
+    if earlier is not None:
+        result = merge_results(earlier, result, str(out.with_suffix(".json")))
     table = format_benchmark(result)
     print(table)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result["table"] = table
     out.with_suffix(".json").write_text(json.dumps(result, indent=2))

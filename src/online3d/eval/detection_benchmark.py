@@ -23,7 +23,7 @@ from online3d.data.classes import SCANNET18
 from online3d.data.dataset import list_scenes, load_scene_boxes
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.readers import ScanNetExportReader
-from online3d.eval.benchmark import SETTINGS, Method, parse_methods
+from online3d.eval.benchmark import SETTINGS, Method, load_for_append, merge_results, parse_methods
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import (
     json_safe,
@@ -159,8 +159,10 @@ def format_detection_benchmark(result: dict[str, Any]) -> str:
 def _plot(result: dict[str, Any], key: str, path: Path) -> None:
     from online3d.viz.plots import plot_benchmark
 
-    rows = {n: [None if math.isnan(p[c][key]) else 100 * p[c][key] for c in result["columns"]]
-            for n, p in result["results"].items()}  # fmt: skip
+    def pct(x: float | None) -> float | None:
+        return None if x is None or math.isnan(x) else 100 * x
+
+    rows = {n: [pct(p[c][key]) for c in result["columns"]] for n, p in result["results"].items()}
     plot_benchmark({"columns": result["columns"], "rows": rows, "metric": f"{key} (%)"}, path)
 
 
@@ -170,12 +172,15 @@ def run_detection_benchmark_command(args: Any) -> int:
     methods = parse_methods(list(args.method or []))
     torch.set_num_threads(args.threads)
     pre = PreprocessConfig(num_points=args.points)
+    out = Path(args.out)
+    earlier = load_for_append(out) if args.append else None
     result = run_detection_benchmark(methods, args.data, pre, args.max_scenes,
                                      args.keyframe_interval, args.device,
                                      progress=not args.quiet)  # fmt: skip
+    if earlier is not None:
+        result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
     table = format_detection_benchmark(result)
     print(table)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result["table"] = table
     out.with_suffix(".json").write_text(json.dumps(json_safe(result), indent=2))
