@@ -170,6 +170,8 @@ class TrainConfig:
         init_from: checkpoint to start from (stage 2: the stage-1 checkpoint).
         adapter_lr_scale: the adapters' learning rate relative to ``lr`` (stage 2: the
             zero-initialised adapters must move further than the pre-trained weights).
+        adapters_only: stage 2 trains the adapters alone; every pre-trained module stays
+            fixed and in eval mode (the single-view model is kept exactly).
     """
 
     stage: int = 1
@@ -185,6 +187,7 @@ class TrainConfig:
     aux_2d_weight: float = 0.0
     init_from: str | None = None
     adapter_lr_scale: float = 1.0
+    adapters_only: bool = False
     class_weights: bool = True
     grad_clip: float = 10.0
     seed: int = 0

@@ -135,3 +135,23 @@ def test_stage0_trains_the_point_only_model_on_reconstructed_crops(data_root, tm
     with pytest.raises(ValueError, match="point-only"):
         train_semseg(experiment(data_root, "bad", stage=0, steps=1), tmp_path / "bad",
                      progress=False)  # fmt: skip
+
+
+def test_stage2_adapters_only_keeps_the_single_view_model_exactly(data_root, tmp_path):
+    sv = tmp_path / "sv"
+    train_semseg(experiment(data_root, "sv", steps=2), sv, progress=False)
+    cfg = experiment(data_root, "online", stage=2, steps=3, scheduler="step", init_from=str(sv),
+                     adapters_only=True, adapter_lr_scale=10.0)  # fmt: skip
+    cfg = ExperimentConfig(name=cfg.name, model=SegmenterConfig(
+        voxel_size=MODEL.voxel_size, image=MODEL.image, point=POINT,
+        adapters=AdapterConfig(max_voxels=5000)), data=cfg.data, train=cfg.train)  # fmt: skip
+    train_semseg(cfg, tmp_path / "online", progress=False)
+    before = load_file(str(sv / "model.safetensors"))
+    after = load_file(str(tmp_path / "online" / "model.safetensors"))
+    kept = [k for k in before if not k.startswith("aux_head.")]
+    assert kept and all(torch.equal(before[k], after[k]) for k in kept)  # BN statistics too
+    gains = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
+    assert gains and any(after[k].abs().sum() > 0 for k in gains)
+    bad = experiment(data_root, "bad", stage=1, steps=1, adapters_only=True)
+    with pytest.raises(ValueError, match="adapters_only"):
+        train_semseg(bad, tmp_path / "bad", progress=False)

@@ -40,7 +40,13 @@ from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
 from online3d.train.loop import param_groups, run_loop
-from online3d.train.semseg import _freeze, random_world_transform, scene_crop, transform_frames
+from online3d.train.semseg import (
+    _freeze,
+    frozen_modules,
+    random_world_transform,
+    scene_crop,
+    transform_frames,
+)
 
 Targets = tuple[torch.Tensor, torch.Tensor]
 
@@ -182,11 +188,16 @@ def train_detection(
     frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
     if frozen_image:
         _freeze(model.image_net)
+    fixed = frozen_modules(model, tc)
+    for m in fixed:
+        _freeze(m)
     params = param_groups(model, tc)
 
     def keep_frozen_eval() -> None:
         if frozen_image:
             _freeze(model.image_net)
+        for m in fixed:
+            _freeze(m)
 
     if tc.stage == 0:
         gts = offline_training_scenes(

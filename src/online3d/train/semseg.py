@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from online3d.config import ExperimentConfig
+from online3d.config import ExperimentConfig, TrainConfig
 from online3d.data.classes import SCANNET20
 from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes
 from online3d.data.preprocess import Batch, FrameInput, collate
@@ -144,6 +144,15 @@ def _freeze(module: torch.nn.Module | None) -> None:
         module.eval()
 
 
+def frozen_modules(model: torch.nn.Module, tc: TrainConfig) -> list[torch.nn.Module]:
+    """The modules ``train.adapters_only`` keeps fixed: every child but ``adapters``."""
+    if not tc.adapters_only:
+        return []
+    if tc.stage != 2 or getattr(model, "adapters", None) is None:
+        raise ValueError("train.adapters_only needs stage 2 and a model with adapters")
+    return [m for name, m in model.named_children() if name != "adapters"]
+
+
 def _require_labels(batch: Batch) -> torch.Tensor:
     if batch.labels is None:
         raise ValueError("training frames have no semantic labels (label-filt missing?)")
@@ -218,6 +227,9 @@ def train_semseg(
     if frozen_image:
         _freeze(model.image_net)
         _freeze(model.aux_head)
+    fixed = frozen_modules(model, tc)
+    for m in fixed:
+        _freeze(m)
     params = param_groups(model, tc)
     aux_w = tc.aux_2d_weight if (model.aux_head is not None and not frozen_image) else 0.0
 
@@ -225,6 +237,8 @@ def train_semseg(
         if frozen_image:
             _freeze(model.image_net)
             _freeze(model.aux_head)
+        for m in fixed:
+            _freeze(m)
 
     if tc.stage == 0:
         scene_sets = offline_training_scenes(
