@@ -52,6 +52,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.run:
         model = load_segmenter(args.run)[0]
+        if args.max_voxels:  # the bound is a run-time setting of each adapter's memory
+            for adapter in model.adapters.point.values():
+                adapter.max_voxels = args.max_voxels
     else:
         cfg = load_experiment(ROOT / "configs/semseg_synth_online.json").model
         if args.max_voxels:
