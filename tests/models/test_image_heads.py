@@ -23,9 +23,8 @@ def _bilinear_naive(x: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
             sx = max((j + 0.5) * w / out_w - 0.5, 0.0)
             x0 = min(int(math.floor(sx)), w - 1)
             x1, fx = min(x0 + 1, w - 1), sx - x0
-            out[:, i, j] = (
-                (1 - fy) * ((1 - fx) * x[:, y0, x0] + fx * x[:, y0, x1])
-                + fy * ((1 - fx) * x[:, y1, x0] + fx * x[:, y1, x1])
+            out[:, i, j] = (1 - fy) * ((1 - fx) * x[:, y0, x0] + fx * x[:, y0, x1]) + fy * (
+                (1 - fx) * x[:, y1, x0] + fx * x[:, y1, x1]
             )
     return out
 

@@ -167,8 +167,13 @@ def test_parameter_counts_scale_with_width(width: int) -> None:
 def test_encode_shapes_and_strides(depth: int, width: int, hw: tuple[int, int]) -> None:
     model = build_resnet(depth, width=width).eval()
     exp = 4 if depth == 50 else 1
-    assert model.out_channels == [width, width * exp, 2 * width * exp, 4 * width * exp,
-                                  8 * width * exp]
+    assert model.out_channels == [
+        width,
+        width * exp,
+        2 * width * exp,
+        4 * width * exp,
+        8 * width * exp,
+    ]
     assert model.strides == [2, 4, 8, 16, 32]
     h, w = hw
     with torch.no_grad():
