@@ -79,9 +79,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     from online3d.demo import (
         DEMO_SEED,
         DET_ONLINE_CHECKPOINT,
-        DET_SV_CHECKPOINT,
         ONLINE_CHECKPOINT,
-        SV_CHECKPOINT,
     )
 
     p = sub.add_parser("demo", help="online vs single-view perception of a fresh SynthRooms scene")
@@ -90,9 +88,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--points", type=int, default=None, help="points per frame")
     p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
-    p.add_argument("--sv-checkpoint", default=str(SV_CHECKPOINT))
+    p.add_argument(
+        "--sv-checkpoint", default=None,
+        help="single-view segmenter run (default: the online run's model without adapters)",
+    )  # fmt: skip
     p.add_argument("--detector", default=str(DET_ONLINE_CHECKPOINT), help="online detector run")
-    p.add_argument("--sv-detector", default=str(DET_SV_CHECKPOINT), help="FCAF3D-SV run")
+    p.add_argument(
+        "--sv-detector", default=None,
+        help="FCAF3D-SV run (default: the online detector without adapters)",
+    )  # fmt: skip
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")

@@ -32,9 +32,7 @@ from online3d.perceiver import OnlinePerceiver
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online"
-SV_CHECKPOINT = ASSETS / "semseg_synth_sv"
 DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online"
-DET_SV_CHECKPOINT = ASSETS / "det_synth_sv"
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
 DEMO_SPEED = (0.05, 0.2)
@@ -229,14 +227,20 @@ def run_demo_command(args: Any) -> int:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     det_online = args.detector if args.detector and Path(args.detector).exists() else None
-    det_sv = args.sv_detector if args.sv_detector and Path(args.sv_detector).exists() else None
+    if args.sv_checkpoint or args.sv_detector:  # separate single-view runs
+        det_sv = args.sv_detector if args.sv_detector else None
+        single_view = OnlinePerceiver.from_checkpoint(
+            args.sv_checkpoint, args.device, args.points, detector=det_sv
+        )
+    else:  # the single-view models inside the (adapters-only) online runs
+        single_view = OnlinePerceiver.from_checkpoint(
+            args.checkpoint, args.device, args.points, detector=det_online, single_view=True
+        )
     perceivers = {
         "online": OnlinePerceiver.from_checkpoint(
             args.checkpoint, args.device, args.points, detector=det_online
         ),
-        "single-view": OnlinePerceiver.from_checkpoint(
-            args.sv_checkpoint, args.device, args.points, detector=det_sv
-        ),
+        "single-view": single_view,
     }
     scene = SynthScene.sample(args.seed, 0, SynthConfig(frames=args.frames, speed=DEMO_SPEED))
     print(

@@ -114,16 +114,21 @@ class OnlinePerceiver:
         device: str = "cpu",
         num_points: int | None = None,
         detector: str | Path | None = None,
+        single_view: bool = False,
     ) -> OnlinePerceiver:
-        """Build from run folders written by ``online3d train`` (segmenter and / or detector)."""
+        """Build from run folders written by ``online3d train`` (segmenter and / or detector).
+
+        ``single_view``: use the runs' models without their adapters (online runs trained
+        with ``train.adapters_only`` contain their single-view models unchanged).
+        """
         from online3d.eval.detection_eval import load_detector
         from online3d.eval.evaluate import load_segmenter
 
         model = cfg = det = None
         if path is not None:
-            model, cfg = load_segmenter(path, device)
+            model, cfg = load_segmenter(path, device, single_view)
         if detector is not None:
-            det, det_cfg = load_detector(detector, device)
+            det, det_cfg = load_detector(detector, device, single_view)
             cfg = cfg or det_cfg
         if cfg is None:
             raise ValueError("from_checkpoint: give a segmenter run, a detector run or both")

@@ -19,6 +19,7 @@ from online3d.config import (
 )
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene, generate_dataset
+from online3d.eval.evaluate import load_segmenter
 from online3d.models.perception.build import build_segmenter
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.train.semseg import train_semseg
@@ -117,6 +118,8 @@ def test_stage2_from_stage1_freezes_image_and_trains_adapters(data_root, tmp_pat
     adapter_gain = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
     assert adapter_gain and any(after[k].abs().sum() > 0 for k in adapter_gain)
     assert all(torch.isfinite(torch.tensor(r[2])) for r in losses_of(online))
+    with pytest.raises(ValueError, match="adapters_only"):
+        load_segmenter(online, single_view=True)
 
 
 def test_stage0_trains_the_point_only_model_on_reconstructed_crops(data_root, tmp_path):
@@ -152,6 +155,11 @@ def test_stage2_adapters_only_keeps_the_single_view_model_exactly(data_root, tmp
     assert kept and all(torch.equal(before[k], after[k]) for k in kept)  # BN statistics too
     gains = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
     assert gains and any(after[k].abs().sum() > 0 for k in gains)
+    # the online run holds the single-view model: loading it without adapters gives SV exactly
+    inner, inner_cfg = load_segmenter(tmp_path / "online", single_view=True)
+    alone = load_segmenter(sv)[0].state_dict()
+    assert inner_cfg.model.adapters is None and set(inner.state_dict()) == set(alone)
+    assert all(torch.equal(v, alone[k]) for k, v in inner.state_dict().items())
     bad = experiment(data_root, "bad", stage=1, steps=1, adapters_only=True)
     with pytest.raises(ValueError, match="adapters_only"):
         train_semseg(bad, tmp_path / "bad", progress=False)

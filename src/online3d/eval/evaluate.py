@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from online3d.config import replace
 from online3d.data.classes import SCANNET20
 from online3d.data.dataset import list_scenes
 from online3d.data.preprocess import PreprocessConfig, collate
@@ -38,15 +39,37 @@ from online3d.train.checkpoint import (
 )
 
 
-def load_segmenter(run: str | Path, device: str = "cpu") -> tuple[SemanticSegmenter, Any]:
-    """Build the model of a run folder and load its weights (eval mode)."""
+def load_segmenter(
+    run: str | Path, device: str = "cpu", single_view: bool = False
+) -> tuple[SemanticSegmenter, Any]:
+    """Build the model of a run folder and load its weights (eval mode).
+
+    ``single_view``: the run's model without its adapters (an online run trained with
+    ``train.adapters_only`` holds its single-view model unchanged).
+    """
     run_dir = resolve_run(run)
     cfg = load_config(run_dir)
     if cfg.task != "semseg":
         raise ValueError(f"{run_dir}: task {cfg.task!r} is not semantic segmentation")
+    if single_view:
+        cfg = single_view_config(cfg, run_dir)
     model = build_segmenter(cfg.model)
-    load_weights(model, run_dir / WEIGHTS_NAME)
+    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix="adapters." if single_view else None)
     return model.to(device).eval(), cfg
+
+
+def single_view_config(cfg: Any, run_dir: Path) -> Any:
+    """``cfg`` with the adapters removed (``single_view`` loading of an online run)."""
+    net = cfg.model if cfg.task == "semseg" else cfg.detector
+    if net.adapters is None:
+        return cfg
+    if not cfg.train.adapters_only:
+        raise ValueError(
+            f"{run_dir}: its stage 2 also trained the single-view network "
+            "(train.adapters_only false), so it holds no single-view model; use the stage-1 run"
+        )
+    net = replace(net, adapters=None)
+    return replace(cfg, model=net) if cfg.task == "semseg" else replace(cfg, detector=net)
 
 
 def evaluate_segmenter(

@@ -103,7 +103,10 @@ TRAINING_ONLY_PREFIXES = ("aux_head.",)
 
 
 def load_weights(
-    model: torch.nn.Module, path: str | Path, allow_missing_prefix: str | None = None
+    model: torch.nn.Module,
+    path: str | Path,
+    allow_missing_prefix: str | None = None,
+    drop_prefix: str | None = None,
 ) -> list[str]:
     """Load safetensors weights into ``model``.
 
@@ -112,6 +115,8 @@ def load_weights(
             the file (an SV checkpoint loaded into an online model: ``"adapters."``).
             Training-only weights in the file (``TRAINING_ONLY_PREFIXES``) are skipped when
             the model has no such module.
+        drop_prefix: weights in the file starting with this prefix are ignored (the
+            single-view model of an online checkpoint: ``"adapters."``).
 
     Returns:
         the model keys that kept their initial values.
@@ -120,6 +125,8 @@ def load_weights(
         state = load_file(str(path))
     except Exception as e:  # safetensors raises several types for broken files
         raise CheckpointError(f"{path}: cannot read weights ({e})") from e
+    if drop_prefix is not None:
+        state = {k: v for k, v in state.items() if not k.startswith(drop_prefix)}
     own = model.state_dict().keys()
     state = {k: v for k, v in state.items() if k in own or not k.startswith(TRAINING_ONLY_PREFIXES)}
     result = model.load_state_dict(state, strict=False)
