@@ -14,8 +14,9 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from online3d.data.dataset import load_scene_boxes
+from online3d.data.dataset import load_scene_boxes, load_scene_ground_truth
 from online3d.data.preprocess import PreprocessConfig, preprocess_frame
 from online3d.data.scene import SceneGroundTruth
 
@@ -120,10 +121,6 @@ def offline_training_scenes(
     Raises:
         ValueError: an unknown ``source``.
     """
-    from tqdm import tqdm
-
-    from online3d.data.dataset import load_scene_ground_truth
-
     if source not in ("reconstructed", "mesh"):
         raise ValueError(f"data.offline_source {source!r}: use 'reconstructed' or 'mesh'")
     out = []
