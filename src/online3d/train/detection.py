@@ -39,10 +39,9 @@ from online3d.data.reconstruct import offline_training_scenes
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
+from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 from online3d.train.semseg import (
-    _freeze,
-    frozen_modules,
     random_world_transform,
     scene_crop,
     transform_frames,
@@ -186,18 +185,8 @@ def train_detection(
         load_weights(model, run_dir / WEIGHTS_NAME)
 
     frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
-    if frozen_image:
-        _freeze(model.image_net)
-    fixed = frozen_modules(model, tc)
-    for m in fixed:
-        _freeze(m)
+    keep_frozen_eval = freeze_for_training(model, tc, [model.image_net], frozen_image)
     params = param_groups(model, tc)
-
-    def keep_frozen_eval() -> None:
-        if frozen_image:
-            _freeze(model.image_net)
-        for m in fixed:
-            _freeze(m)
 
     if tc.stage == 0:
         gts = offline_training_scenes(

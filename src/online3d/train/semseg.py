@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from online3d.config import ExperimentConfig, TrainConfig
+from online3d.config import ExperimentConfig
 from online3d.data.classes import SCANNET20
 from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes
 from online3d.data.preprocess import Batch, FrameInput, collate
@@ -28,6 +28,7 @@ from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import project_to_pixels, sample_image_features
 from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
+from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 
 
@@ -138,21 +139,6 @@ def point_aux_loss(
     return F.cross_entropy(logits, batch.labels, weight=weights, ignore_index=-1)
 
 
-def _freeze(module: torch.nn.Module | None) -> None:
-    if module is not None:
-        module.requires_grad_(False)
-        module.eval()
-
-
-def frozen_modules(model: torch.nn.Module, tc: TrainConfig) -> list[torch.nn.Module]:
-    """The modules ``train.adapters_only`` keeps fixed: every child but ``adapters``."""
-    if not tc.adapters_only:
-        return []
-    if tc.stage != 2 or getattr(model, "adapters", None) is None:
-        raise ValueError("train.adapters_only needs stage 2 and a model with adapters")
-    return [m for name, m in model.named_children() if name != "adapters"]
-
-
 def _require_labels(batch: Batch) -> torch.Tensor:
     if batch.labels is None:
         raise ValueError("training frames have no semantic labels (label-filt missing?)")
@@ -224,21 +210,11 @@ def train_semseg(
         resume = True  # the main phase continues from the pre-trained weights just saved
 
     frozen_image = tc.freeze_image and (pretrain or tc.stage == 2 or tc.init_from is not None)
-    if frozen_image:
-        _freeze(model.image_net)
-        _freeze(model.aux_head)
-    fixed = frozen_modules(model, tc)
-    for m in fixed:
-        _freeze(m)
+    keep_frozen_eval = freeze_for_training(
+        model, tc, [model.image_net, model.aux_head], frozen_image
+    )
     params = param_groups(model, tc)
     aux_w = tc.aux_2d_weight if (model.aux_head is not None and not frozen_image) else 0.0
-
-    def keep_frozen_eval() -> None:
-        if frozen_image:
-            _freeze(model.image_net)
-            _freeze(model.aux_head)
-        for m in fixed:
-            _freeze(m)
 
     if tc.stage == 0:
         scene_sets = offline_training_scenes(
