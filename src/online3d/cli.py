@@ -124,6 +124,11 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("run", help="run folder")
     p.add_argument("dest", help="destination folder")
     p.add_argument("--full-precision", action="store_true", help="keep float32 weights")
+    p.add_argument(
+        "--single-view",
+        action="store_true",
+        help="export the single-view model of an adapters-only online run (no adapters)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

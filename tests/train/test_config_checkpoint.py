@@ -104,3 +104,38 @@ def test_export_halves_weights_and_keeps_outputs(tmp_path):
         a, b = ref(batch).logits.softmax(1), small(batch).logits.softmax(1)
     assert (a - b).abs().max() < 2e-2
     assert (a.argmax(1) == b.argmax(1)).float().mean() > 0.97
+
+
+def test_export_single_view_drops_adapters_and_refuses_other_online_runs(tmp_path):
+    from online3d.train.export import export_run
+
+    cfg = load_experiment(CONFIGS[0].parent / "semseg_synth_online_adapters.json")
+    torch.manual_seed(0)
+    online = build_segmenter(cfg.model).eval()
+    with torch.no_grad():  # trained-looking adapters: the export must not carry them
+        for name, p in online.named_parameters():
+            if name.startswith("adapters."):
+                p.normal_()
+    save_run(tmp_path / "run", online, cfg)
+    export_run(tmp_path / "run", tmp_path / "sv", half=False, single_view=True)
+    sv_cfg = load_config(tmp_path / "sv")
+    assert sv_cfg.model.adapters is None and sv_cfg.model.point == cfg.model.point
+    sv = build_segmenter(sv_cfg.model)
+    assert load_weights(sv, tmp_path / "sv" / "model.safetensors") == []
+    ref = {k: v for k, v in online.state_dict().items() if not k.startswith("adapters.")}
+    assert sv.state_dict().keys() == ref.keys()
+    assert all(torch.equal(sv.state_dict()[k], v) for k, v in ref.items())
+    # usable as train.init_from of a new stage 2: the adapters start from zero-init again
+    fresh = build_segmenter(cfg.model)
+    missing = load_weights(
+        fresh, tmp_path / "sv" / "model.safetensors", allow_missing_prefix="adapters."
+    )
+    assert missing and all(k.startswith("adapters.") for k in missing)
+
+    recipe2 = load_experiment(CONFIGS[0].parent / "semseg_synth_online.json")
+    save_run(tmp_path / "r2", build_segmenter(recipe2.model), recipe2)
+    with pytest.raises(ValueError, match="adapters_only"):
+        export_run(tmp_path / "r2", tmp_path / "r2_sv", single_view=True)
+    assert not (tmp_path / "r2_sv").exists()
+    with pytest.raises(ValueError, match="run folder itself"):
+        export_run(tmp_path / "run", tmp_path / "run")

@@ -3,44 +3,77 @@
 Only what inference needs is kept: ``config.json`` and the weights, stored as float16
 (halving the size; :func:`~online3d.train.checkpoint.load_weights` casts them back to the
 model's dtype). Training-only weights (the 2D auxiliary head) are dropped.
+
+``--single-view`` writes the run's single-view model instead: the adapters' weights are left
+out and the config says ``adapters: null``. This is exact only for an online run trained with
+``train.adapters_only`` (its other weights are the stage-1 weights unchanged); any other online
+run is refused. The result is a stage-1 run folder: ``sv=`` rows of the benchmark and
+``train.init_from`` of stage 2 accept it, so the shipped checkpoints are enough to retrain or
+ablate the adapters without training stage 1 again.
 """
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any
 
 from safetensors.torch import load_file, save
 
 from online3d.train.checkpoint import (
-    CONFIG_NAME,
     TRAINING_ONLY_PREFIXES,
     WEIGHTS_NAME,
     atomic_write,
+    load_config,
     resolve_run,
+    write_config,
 )
 
+ADAPTER_PREFIX = "adapters."
 
-def export_run(run: str | Path, dest: str | Path, half: bool = True) -> Path:
-    """Write ``dest/config.json`` and ``dest/model.safetensors`` from a run folder."""
+
+def export_run(
+    run: str | Path, dest: str | Path, half: bool = True, single_view: bool = False
+) -> Path:
+    """Write ``dest/config.json`` and ``dest/model.safetensors`` from a run folder.
+
+    Args:
+        half: store floating-point weights as float16.
+        single_view: export the single-view model of an adapters-only online run (adapters
+            dropped from weights and config); raises ``ValueError`` for any other online run.
+    """
+    from online3d.eval.evaluate import single_view_config
+
     src = resolve_run(run)
     dest = Path(dest)
-    dest.mkdir(parents=True, exist_ok=True)
+    if dest.resolve() == src.resolve():
+        raise ValueError(f"{dest} is the run folder itself: export into a different folder")
+    config = load_config(src)
+    if single_view:
+        config = single_view_config(config, src)
     state = load_file(str(src / WEIGHTS_NAME))
     out = {}
     for k, v in state.items():
-        if k.startswith(TRAINING_ONLY_PREFIXES):
+        if k.startswith(TRAINING_ONLY_PREFIXES) or (single_view and k.startswith(ADAPTER_PREFIX)):
             continue
         out[k] = v.half() if half and v.is_floating_point() else v
-    blob = save(out, metadata={"exported_from": src.name, "dtype": "float16" if half else "as-is"})
+    meta = {"exported_from": src.name, "dtype": "float16" if half else "as-is"}
+    if single_view:
+        meta["single_view"] = "true"
+    blob = save(out, metadata=meta)
+    dest.mkdir(parents=True, exist_ok=True)
     atomic_write(dest / WEIGHTS_NAME, lambda f: f.write(blob))
-    shutil.copyfile(src / CONFIG_NAME, dest / CONFIG_NAME)
+    write_config(config, dest)
     return dest
 
 
 def run_export_command(args: Any) -> int:
-    dest = export_run(args.run, args.dest, half=not args.full_precision)
+    try:
+        dest = export_run(
+            args.run, args.dest, half=not args.full_precision, single_view=args.single_view
+        )
+    except ValueError as e:
+        print(f"online3d export: {e}")
+        return 2
     size = (dest / WEIGHTS_NAME).stat().st_size / 2**20
     print(f"exported {args.run} to {dest} ({size:.1f} MiB of weights)")
     return 0
