@@ -14,6 +14,7 @@ ablate the adapters without training stage 1 again.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +73,7 @@ def run_export_command(args: Any) -> int:
             args.run, args.dest, half=not args.full_precision, single_view=args.single_view
         )
     except ValueError as e:
-        print(f"online3d export: {e}")
+        print(f"online3d export: {e}", file=sys.stderr)
         return 2
     size = (dest / WEIGHTS_NAME).stat().st_size / 2**20
     print(f"exported {args.run} to {dest} ({size:.1f} MiB of weights)")
