@@ -29,17 +29,18 @@ from online3d.data.dataset import SceneBoxes, list_scenes, load_scene_boxes
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.detection import DetectionEvaluator
-from online3d.eval.evaluate import single_view_config
 from online3d.eval.sequences import eval_preprocess, preprocess_all
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import (
+    ADAPTER_PREFIX,
     WEIGHTS_NAME,
     atomic_write,
     load_config,
     load_weights,
     resolve_run,
+    single_view_config,
 )
 
 FramePrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -78,7 +79,7 @@ def load_detector(
         cfg = single_view_config(cfg, run_dir)
         assert cfg.detector is not None
     model = build_detector(cfg.detector)
-    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix="adapters." if single_view else None)
+    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=ADAPTER_PREFIX if single_view else None)
     return model.to(device).eval(), cfg
 
 

@@ -16,7 +16,6 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from online3d.config import replace
 from online3d.data.classes import SCANNET20
 from online3d.data.dataset import list_scenes
 from online3d.data.preprocess import PreprocessConfig, collate
@@ -31,11 +30,13 @@ from online3d.eval.sequences import (
 from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.train.checkpoint import (
+    ADAPTER_PREFIX,
     WEIGHTS_NAME,
     atomic_write,
     load_config,
     load_weights,
     resolve_run,
+    single_view_config,
 )
 
 
@@ -54,22 +55,8 @@ def load_segmenter(
     if single_view:
         cfg = single_view_config(cfg, run_dir)
     model = build_segmenter(cfg.model)
-    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix="adapters." if single_view else None)
+    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=ADAPTER_PREFIX if single_view else None)
     return model.to(device).eval(), cfg
-
-
-def single_view_config(cfg: Any, run_dir: Path) -> Any:
-    """``cfg`` with the adapters removed (``single_view`` loading of an online run)."""
-    net = cfg.model if cfg.task == "semseg" else cfg.detector
-    if net.adapters is None:
-        return cfg
-    if not cfg.train.adapters_only:
-        raise ValueError(
-            f"{run_dir}: its stage 2 also trained the single-view network "
-            "(train.adapters_only false), so it holds no single-view model; use the stage-1 run"
-        )
-    net = replace(net, adapters=None)
-    return replace(cfg, model=net) if cfg.task == "semseg" else replace(cfg, detector=net)
 
 
 def evaluate_segmenter(

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save
 
-from online3d.config import ExperimentConfig, load_experiment, save_experiment, to_dict
+from online3d.config import ExperimentConfig, load_experiment, replace, save_experiment, to_dict
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -96,6 +96,28 @@ def resolve_run(path: str | Path) -> Path:
 
 def load_config(path: str | Path) -> ExperimentConfig:
     return load_experiment(resolve_run(path) / CONFIG_NAME)
+
+
+ADAPTER_PREFIX = "adapters."
+"""Weights of the memory-based adapters; everything else is the single-view model."""
+
+
+def single_view_config(cfg: ExperimentConfig, run_dir: str | Path) -> ExperimentConfig:
+    """``cfg`` with the adapters removed (``single_view`` loading or export of an online run).
+
+    Raises ``ValueError`` for an online run trained without ``train.adapters_only``: its stage 2
+    changed the single-view weights too, so it holds no single-view model.
+    """
+    net = cfg.model if cfg.task == "semseg" else cfg.detector
+    if net.adapters is None:
+        return cfg
+    if not cfg.train.adapters_only:
+        raise ValueError(
+            f"{run_dir}: its stage 2 also trained the single-view network "
+            "(train.adapters_only false), so it holds no single-view model; use the stage-1 run"
+        )
+    net = replace(net, adapters=None)
+    return replace(cfg, model=net) if cfg.task == "semseg" else replace(cfg, detector=net)
 
 
 TRAINING_ONLY_PREFIXES = ("aux_head.",)

@@ -38,7 +38,7 @@ from online3d.data.preprocess import FrameInput, collate
 from online3d.data.reconstruct import offline_training_scenes
 from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
-from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
+from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 from online3d.train.semseg import (
@@ -180,7 +180,7 @@ def train_detection(
     if tc.init_from:
         init = Path(tc.init_from)
         load_weights(model, init / WEIGHTS_NAME if init.is_dir() else init,
-                     allow_missing_prefix="adapters.")  # fmt: skip
+                     allow_missing_prefix=ADAPTER_PREFIX)  # fmt: skip
     if resume and (run_dir / WEIGHTS_NAME).is_file():
         load_weights(model, run_dir / WEIGHTS_NAME)
 

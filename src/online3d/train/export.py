@@ -21,15 +21,15 @@ from typing import Any
 from safetensors.torch import load_file, save
 
 from online3d.train.checkpoint import (
+    ADAPTER_PREFIX,
     TRAINING_ONLY_PREFIXES,
     WEIGHTS_NAME,
     atomic_write,
     load_config,
     resolve_run,
+    single_view_config,
     write_config,
 )
-
-ADAPTER_PREFIX = "adapters."
 
 
 def export_run(
@@ -42,8 +42,6 @@ def export_run(
         single_view: export the single-view model of an adapters-only online run (adapters
             dropped from weights and config); raises ``ValueError`` for any other online run.
     """
-    from online3d.eval.evaluate import single_view_config
-
     src = resolve_run(run)
     dest = Path(dest)
     if dest.resolve() == src.resolve():

@@ -27,7 +27,7 @@ from online3d.data.scene import SceneGroundTruth
 from online3d.models.perception.build import build_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import project_to_pixels, sample_image_features
-from online3d.train.checkpoint import WEIGHTS_NAME, load_weights
+from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 
@@ -165,7 +165,7 @@ def train_semseg(
     if tc.init_from:
         load_weights(model, Path(tc.init_from) / "model.safetensors"
                      if Path(tc.init_from).is_dir() else tc.init_from,
-                     allow_missing_prefix="adapters.")  # fmt: skip
+                     allow_missing_prefix=ADAPTER_PREFIX)  # fmt: skip
     if resume and (run_dir / WEIGHTS_NAME).is_file():
         load_weights(model, run_dir / WEIGHTS_NAME)
     if tc.stage == 0 and config.model.image is not None:
