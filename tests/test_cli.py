@@ -10,7 +10,7 @@ import pytest
 from online3d.cli import main
 from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
 
-REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "slambook_dining"
+REAL = Path(__file__).resolve().parent / "fixtures" / "slambook_dining"
 
 
 def test_shipped_checkpoints_exist():

@@ -53,8 +53,9 @@ def observed_ground_truth(
     pts = torch.cat([x.points for x in inputs])
     labs = torch.cat([x.labels for x in inputs])  # type: ignore[misc]
     keys, gt = voxel_ground_truth(pts, labs, perceiver.fusion.voxel_size, len(SCANNET20))
-    pos = torch.searchsorted(keys, perceiver.fusion.keys).clamp(max=len(keys) - 1)
-    hit = keys[pos] == perceiver.fusion.keys
+    fused_keys = perceiver.fusion.keys
+    pos = torch.searchsorted(keys, fused_keys).clamp(max=len(keys) - 1)
+    hit = keys[pos] == fused_keys
     out = torch.where(hit, gt[pos], torch.full_like(pos, -1))
     return out.numpy(), perceiver.fusion.points().numpy()
 

@@ -14,10 +14,12 @@ the fused scene and the box history exactly as they were; so does an error insid
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +29,7 @@ import torch
 from online3d.data.frame import Frame, InvalidFrameError
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.models.heads.box_fusion import BoxFusion
-from online3d.models.heads.semantic_fusion import SemanticFusion
+from online3d.models.heads.semantic_fusion import FusionSnapshot, SemanticFusion
 from online3d.models.perception.detector import Detector
 from online3d.models.perception.segmenter import SemanticSegmenter
 
@@ -36,9 +38,17 @@ def _empty(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
     return np.zeros(shape, dtype=dtype)
 
 
+class NonFiniteOutputError(RuntimeError):
+    """A model produced NaN or inf: the step is refused and the stream state restored."""
+
+
 @dataclass
 class SceneState:
     """What the scene observed so far contains, after one step.
+
+    The fused arrays are read lazily from an immutable snapshot of the scene map, so taking a
+    state costs nothing per step, and a state kept from step t never changes afterwards
+    (later steps copy what they change). Each array is built on first access and cached.
 
     Attributes:
         points: (M, 3) float32 world metres, one per fused 2 cm voxel.
@@ -52,12 +62,12 @@ class SceneState:
         skipped: the frame was rejected; reason: why.
         frame_points: (P, 3) this step's sampled points; frame_scores: (P, C) their class
             scores before fusion (None for a skipped frame or without a segmenter).
+        T_align: (4, 4) float64 world -> reported frame transform the stream was given
+            (identity unless the stream was gravity-aligned).
     """
 
-    points: np.ndarray
-    colors: np.ndarray
-    labels: np.ndarray
-    scores: np.ndarray
+    scene: FusionSnapshot
+    has_labels: bool
     frame_index: int
     step: int
     latency_ms: float
@@ -68,6 +78,46 @@ class SceneState:
     reason: str = ""
     frame_points: np.ndarray | None = None
     frame_scores: np.ndarray | None = None
+    T_align: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @cached_property
+    def points(self) -> np.ndarray:
+        return _readonly(self.scene.points().numpy())
+
+    @cached_property
+    def colors(self) -> np.ndarray:
+        return _readonly(self.scene.colors().numpy())
+
+    @cached_property
+    def labels(self) -> np.ndarray:
+        if not self.has_labels:
+            return _readonly(np.full(self.scene.rows, -1, dtype=np.int64))
+        return _readonly(self.scene.labels().numpy())
+
+    @cached_property
+    def scores(self) -> np.ndarray:
+        return _readonly(self.scene.scores.numpy())
+
+    @property
+    def num_points(self) -> int:
+        """M, the number of fused voxels (without building any array)."""
+        return self.scene.rows
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+def _frame_index(frame: object) -> int:
+    """Best-effort index of a raw input, for messages about frames that fail validation."""
+    value = getattr(frame, "index", None)
+    if isinstance(frame, Mapping):
+        value = frame.get("index", -1)
+    try:
+        return int(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        return -1
 
 
 class OnlinePerceiver:
@@ -82,6 +132,8 @@ class OnlinePerceiver:
         detector: an optional :class:`Detector`; its boxes are fused across frames with
             :class:`BoxFusion` (paper: IoU 0.5, delta 0.03).
         box_threshold: score below which per-frame boxes are dropped before fusion.
+        max_scene_voxels: optional bound on the fused scene map: past it, the voxels
+            farthest from the current camera are dropped (see :class:`SemanticFusion`).
     """
 
     def __init__(
@@ -92,6 +144,7 @@ class OnlinePerceiver:
         fusion_voxel: float = 0.02,
         detector: Detector | None = None,
         box_threshold: float = 0.1,
+        max_scene_voxels: int | None = None,
     ) -> None:
         if model is None and detector is None:
             raise ValueError("OnlinePerceiver needs a segmenter, a detector or both")
@@ -100,7 +153,7 @@ class OnlinePerceiver:
         self.detector = None if detector is None else detector.to(self.device).eval()
         self.preprocess = preprocess or PreprocessConfig(num_points=20000)
         classes = 1 if model is None else model.num_classes
-        self.fusion = SemanticFusion(classes, fusion_voxel)
+        self.fusion = SemanticFusion(classes, fusion_voxel, max_scene_voxels)
         self.state = None if model is None else model.new_state()
         self.det_state = None if detector is None else detector.new_state()
         self.boxes = BoxFusion()
@@ -115,6 +168,7 @@ class OnlinePerceiver:
         num_points: int | None = None,
         detector: str | Path | None = None,
         single_view: bool = False,
+        max_scene_voxels: int | None = None,
     ) -> OnlinePerceiver:
         """Build from run folders written by ``online3d train`` (segmenter and / or detector).
 
@@ -135,7 +189,7 @@ class OnlinePerceiver:
         from online3d.eval.sequences import eval_preprocess
 
         pre = eval_preprocess(cfg.data.test, num_points)
-        return cls(model, pre, device, detector=det)
+        return cls(model, pre, device, detector=det, max_scene_voxels=max_scene_voxels)
 
     def reset(self) -> None:
         """Start a new scene: clear memories, fused predictions and the box history."""
@@ -150,8 +204,22 @@ class OnlinePerceiver:
         if isinstance(frame, Frame):
             return frame
         if isinstance(frame, Mapping):
-            return Frame(**frame)
-        raise TypeError(f"step() takes a Frame or a mapping of Frame fields, got {type(frame)}")
+            known = {f.name for f in dataclasses.fields(Frame)}
+            unknown = sorted(str(k) for k in frame if k not in known)
+            if unknown:
+                raise InvalidFrameError(
+                    f"frame dict has unknown fields {unknown}; a frame takes {sorted(known)}"
+                )
+            missing = [k for k in ("rgb", "depth", "K", "T_wc") if k not in frame]
+            if missing:
+                raise InvalidFrameError(f"frame dict lacks the required fields {missing}")
+            try:
+                return Frame(**frame)
+            except (TypeError, ValueError) as e:  # a field Frame could not even coerce
+                raise InvalidFrameError(f"frame dict: {e}") from e
+        raise InvalidFrameError(
+            f"step() takes a Frame or a mapping of Frame fields, got {type(frame).__name__}"
+        )
 
     def _scene(
         self,
@@ -161,45 +229,45 @@ class OnlinePerceiver:
         reason: str = "",
         frame: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> SceneState:
-        hist = None
-        if self.detector is not None:
-            b = self.boxes
-            hist = (b.boxes.numpy(), b.scores.numpy(), b.classes.numpy())
-        labels = self.fusion.labels().numpy()
-        if self.model is None:
-            labels = np.full(len(labels), -1, dtype=np.int64)
         state = SceneState(
-            points=self.fusion.points().numpy(),
-            colors=self.fusion.colors().numpy(),
-            labels=labels,
-            scores=self.fusion.scores.numpy(),
+            scene=self.fusion.snapshot(),
+            has_labels=self.model is not None,
             frame_index=index,
             step=self.steps,
             latency_ms=latency,
             skipped=skipped,
             reason=reason,
-            frame_points=None if frame is None else frame[0].numpy(),
-            frame_scores=None if frame is None else frame[1].numpy(),
+            frame_points=None if frame is None else frame[0].numpy().copy(),
+            frame_scores=None if frame is None else frame[1].numpy().copy(),
         )
-        if hist is not None:
-            state.boxes, state.box_scores, state.box_classes = hist
+        if self.detector is not None:
+            b = self.boxes
+            state.boxes = b.boxes.numpy().copy()
+            state.box_scores = b.scores.numpy().copy()
+            state.box_classes = b.classes.numpy().copy()
         return state
 
     def step(self, frame: Frame | Mapping[str, Any]) -> SceneState:
-        """Process one frame and return the scene so far."""
-        index = -1
+        """Process one frame and return the scene so far.
+
+        All or nothing: the memories, the fused scene, the box history and the step counter
+        change only when every stage succeeded. A frame that fails validation
+        (:class:`InvalidFrameError`) is skipped and reported in the returned state; any other
+        error (including :class:`NonFiniteOutputError` for NaN / inf model outputs) is
+        raised with the whole state as before the call.
+        """
+        index = _frame_index(frame)
         try:
-            if isinstance(frame, Mapping):
-                index = int(frame.get("index", -1))
             f = self._coerce(frame)
             index = f.index
             inp = preprocess_frame(f, self.preprocess, None)
             if len(inp.points) == 0:
                 raise InvalidFrameError(f"frame {f.name}: field 'depth': no valid depth pixel")
-        except (InvalidFrameError, ValueError, TypeError) as e:
+        except InvalidFrameError as e:
             warnings.warn(f"online3d: skipped frame {index}: {e}", stacklevel=2)
             return self._scene(index, 0.0, skipped=True, reason=str(e))
         snaps = [None if s is None else s.snapshot() for s in (self.state, self.det_state)]
+        box_snap = self.boxes.snapshot()
         t0 = time.perf_counter()
         scores = det = None
         try:
@@ -207,21 +275,29 @@ class OnlinePerceiver:
                 batch = collate([inp]).to(self.device)
                 if self.model is not None:
                     scores = self.model(batch, self.state).logits.softmax(1).cpu()
+                    _check_finite("segmenter class scores", scores)
                 if self.detector is not None:
                     out = self.detector(batch, self.det_state)
-                    det = self.detector.predict(out, self.box_threshold)[0]
+                    for lvl in out.levels:
+                        for name in ("cls_logits", "centerness", "distances"):
+                            _check_finite(f"detector {name}", getattr(lvl, name))
+                    det = tuple(t.cpu() for t in self.detector.predict(out, self.box_threshold)[0])
+                    _check_finite("detector boxes", det[0])
+                    _check_finite("detector box scores", det[1])
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
-        except Exception:
+            if scores is None:
+                scores = torch.zeros((len(inp.points), 1))
+            fused = self.fusion.prepare(inp.points, scores, inp.colors, inp.T_wc[:3, 3])
+            if det is not None:
+                self.boxes.update(*det)
+        except BaseException:
             for s, snap in zip((self.state, self.det_state), snaps, strict=True):
                 if s is not None:
                     s.restore(snap)
+            self.boxes.restore(box_snap)
             raise
-        if scores is None:
-            scores = torch.zeros((len(inp.points), 1))
-        self.fusion.update(inp.points, scores, inp.colors)
-        if det is not None:
-            self.boxes.update(*(t.cpu() for t in det))
+        self.fusion.commit(fused)
         self.steps += 1
         latency = 1000 * (time.perf_counter() - t0)
         return self._scene(index, latency, frame=(inp.points, scores) if self.model else None)
@@ -241,11 +317,34 @@ class OnlinePerceiver:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Resume a stream saved with :meth:`state_dict` (validated; all or nothing)."""
         for mine, key in ((self.state, "memory"), (self.det_state, "det_memory")):
             if (state.get(key) is None) != (mine is None):
                 raise ValueError(f"saved stream state and perceiver disagree on {key!r}")
-            if mine is not None:
-                mine.load_state_dict(state[key])
-        self.fusion.load_state_dict(state["fusion"])
-        self.boxes.load_state_dict(state["boxes"])
-        self.steps = int(state["steps"])
+        snaps = [None if s is None else s.snapshot() for s in (self.state, self.det_state)]
+        fusion = SemanticFusion(self.fusion.num_classes, self.fusion.voxel_size,
+                                self.fusion.max_voxels)  # fmt: skip
+        boxes = BoxFusion(self.boxes.iou_match, self.boxes.nms_iou, self.boxes.delta,
+                          self.boxes.max_boxes)  # fmt: skip
+        try:
+            for mine, key in ((self.state, "memory"), (self.det_state, "det_memory")):
+                if mine is not None:
+                    mine.load_state_dict(state[key])
+            fusion.load_state_dict(state["fusion"])
+            boxes.load_state_dict(state["boxes"])
+            steps = int(state["steps"])
+        except BaseException:
+            for s, snap in zip((self.state, self.det_state), snaps, strict=True):
+                if s is not None:
+                    s.restore(snap)
+            raise
+        self.fusion, self.boxes, self.steps = fusion, boxes, steps
+
+
+def _check_finite(what: str, t: torch.Tensor) -> None:
+    if t.numel() and not bool(torch.isfinite(t).all()):
+        bad = int((~torch.isfinite(t)).sum())
+        raise NonFiniteOutputError(
+            f"online3d: the {what} contain {bad} NaN / inf values; the step was refused and "
+            "the stream state is unchanged (check the model weights and the input frame)"
+        )

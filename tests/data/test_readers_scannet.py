@@ -13,9 +13,7 @@ from online3d.data.frame import IGNORE_LABEL, InvalidFrameError
 from online3d.data.readers import ReaderError, ScanNetExportReader, open_sequence
 from online3d.geometry.camera import depth_reprojection_error
 
-REAL_FIXTURE = (
-    Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real" / "slambook_dining"
-)
+REAL_FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "slambook_dining"
 
 H, W = 6, 8  # depth resolution of the synthetic scenes; colour is written at 2x
 K_DEPTH = np.array([[10.0, 0, 3.5, 0], [0, 10.0, 2.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])

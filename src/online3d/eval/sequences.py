@@ -119,19 +119,45 @@ def score_fusion(
     if len(labs) != len(pts):
         raise ValueError("every frame of an evaluated sequence needs labels")
     keys, gt = voxel_ground_truth(pts, labs, fusion_voxel, num_classes)
-    pos = torch.searchsorted(fusion.keys, keys).clamp(max=max(len(fusion) - 1, 0))
-    pred = fusion.labels()[pos] if len(fusion) else torch.zeros_like(gt)
+    pred = fusion.labels_of_keys(keys) if len(fusion) else torch.zeros_like(gt)
     return SequenceResult(pred.numpy(), gt.numpy(), latencies or [])
 
 
 def eval_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
-    """A run's evaluation sampling, optionally with another number of points per frame."""
-    return dataclasses.replace(config, num_points=num_points or config.num_points)
+    """A run's evaluation sampling (its ``data.test``: depth range, image size), optionally
+    with another number of points per frame. ``image_size`` is normalised to a tuple of ints
+    (configs read from JSON may hold a list), so equal settings compare and hash equal."""
+    size = None if config.image_size is None else tuple(int(v) for v in config.image_size)
+    return dataclasses.replace(
+        config,
+        num_points=num_points or config.num_points,
+        image_size=size,  # type: ignore[arg-type]
+    )
 
 
 def preprocess_all(frames: Iterable[Frame], config: PreprocessConfig) -> list[FrameInput]:
     """Deterministic preprocessing of evaluation frames (the one preprocessing path)."""
     return [preprocess_frame(f, config, None) for f in frames]
+
+
+def preprocess_many(
+    frames: Iterable[Frame], configs: Iterable[PreprocessConfig]
+) -> dict[PreprocessConfig, list[FrameInput]]:
+    """:func:`preprocess_all` under several settings, reading every frame once.
+
+    Rows of a benchmark table keep their own run's preprocessing (image size, depth range);
+    with the same ``num_points`` and depth range their sampled points are identical (the
+    sample is seeded by the frame index), only the image given to the model differs.
+
+    Returns:
+        ``{config: [FrameInput per frame]}`` for each distinct config.
+    """
+    unique = list(dict.fromkeys(configs))
+    out: dict[PreprocessConfig, list[FrameInput]] = {c: [] for c in unique}
+    for f in frames:
+        for c in unique:
+            out[c].append(preprocess_frame(f, c, None))
+    return out
 
 
 def confusion_of(results: Iterable[SequenceResult], num_classes: int) -> ConfusionMatrix:

@@ -140,6 +140,14 @@ class BoxFusion:
         self.step += 1
         return self.boxes, self.scores, self.classes
 
+    def snapshot(self) -> tuple:
+        """Cheap references to the history (:meth:`update` replaces, never mutates, tensors)."""
+        return self.boxes, self.scores, self.classes, self.frames, self.step
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a :meth:`snapshot` (e.g. after a failed step)."""
+        self.boxes, self.scores, self.classes, self.frames, self.step = snap
+
     def state_dict(self) -> dict[str, Any]:
         """Copy of the history: tensors ``boxes``, ``scores``, ``classes``, ``frames`` (the
         step at which each box arrived) and the int ``step``."""
