@@ -14,13 +14,14 @@ Also times the single-view model at 5k and 20k points per frame.
 
 Without run folders the configs' untrained models are timed (a segmenter's latency does not
 depend on its weights; a detector's pruning does, so pass trained runs for detection).
-Prints a table, writes benchmarks/results/bench_latency_<task>.json.
+Prints a table, writes benchmarks/results/bench_latency_<task>.json (atomically, with the
+provenance of :func:`online3d.eval.provenance.provenance`: commit, configs and weights hashes
+of the runs, the stream's seed, versions, machine, command line, time).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
@@ -31,12 +32,14 @@ import torch
 from online3d.config import load_experiment
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene
-from online3d.eval.detection_eval import load_detector
-from online3d.eval.evaluate import load_segmenter
-from online3d.models.perception.build import build_segmenter
-from online3d.models.perception.build_detector import build_detector
+from online3d.eval.provenance import provenance
+from online3d.factory.models import build_detector, build_segmenter
+from online3d.factory.runs import load_detector, load_segmenter
+from online3d.fileio import atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[1]
+LATENCY_SEED = 3
+"""SynthRooms seed of the timed stream (scene index 0)."""
 
 
 def model_from(task: str, run: str | None, kind: str):
@@ -84,7 +87,11 @@ def main() -> None:
     online, sv = step_fn(t, online_model), step_fn(t, model_from(t, args.sv, "sv"))
     offline = step_fn(t, model_from(t, args.offline, "offline"))
     kmax = max(args.keyframes) + args.repeats
-    scene = SynthScene.sample(3, 0, SynthConfig(frames=kmax, speed=(0.05, 0.2)))
+    synth = SynthConfig(frames=kmax, speed=(0.05, 0.2))
+    scene = SynthScene.sample(LATENCY_SEED, 0, synth)
+    data_seeds = {"generator": "synthrooms (in memory)", "seed": LATENCY_SEED,
+                  "scenes": {scene.name: {"seed": LATENCY_SEED, "index": 0}},
+                  "config": {"frames": synth.frames, "speed": list(synth.speed)}}  # fmt: skip
     pre = PreprocessConfig(num_points=args.points)
     inputs: list[FrameInput] = [preprocess_frame(f, pre) for f in scene.frames()]
     rows = []
@@ -133,13 +140,14 @@ def main() -> None:
         print(f"{k:>10}{r['online_ms']:>12.1f}{r['sv_ms']:>10.1f}{r['offline_ms']:>12.1f}"
               f"{r['online_over_sv']:>11.2f}{r['offline_over_online']:>16.2f}")  # fmt: skip
     out = Path(args.out or ROOT / f"benchmarks/results/bench_latency_{t}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
+    runs = [r for r in (args.online, args.sv, args.offline) if r]
+    atomic_write_json(out, {
         "benchmark": f"latency_{t}", "points": args.points, "threads": args.threads,
         "sv_steps": rows, "keyframes": {str(k): v for k, v in results.items()},
         "checkpoints": {"online": args.online, "sv": args.sv, "offline": args.offline},
         "machine": platform.platform(), "cpu_threads": torch.get_num_threads(),
-    }, indent=2))  # fmt: skip
+        "provenance": provenance(runs, None, data_seeds=data_seeds),
+    }, indent=2)  # fmt: skip
     print(f"\nwrote {out}")
 
 

@@ -1,35 +1,39 @@
-"""Bounded memory on a long stream: voxel counts and process memory over 2000 frames.
+"""Flat cost on a long stream: step latency, voxel counts and process memory over 5000 frames.
 
 Streams a long SynthRooms scan (the camera walks the room's loop again and again, rendered on
-the fly) through the online segmenter with the shipped config's memory bound, and records
-every 100 frames the voxel count of each point-memory level, the fused-scene size and the
-process's resident memory. The point memory must stay at or under N_max and the resident
-memory must stop growing once the room is covered (the fused map grows with the observed
-area only).
+the fly) through the online segmenter, and records every ``--every`` frames the voxel count of
+each point-memory level, the fused-scene size and the process's resident memory, and at the
+``--at`` frames (default 100 / 1000 / 5000) the median step latency of the ``--window`` steps
+ending there. The per-step cost must not grow with the fused scene (goal: the latency at frame
+5000 within 10 % of frame 100); the point memory must stay at or under N_max; with
+``--max-scene-voxels`` the fused map is bounded too (the voxels farthest from the camera go).
 
-    .venv/bin/python benchmarks/bench_memory.py [--frames 2000] [--run RUN]
+    .venv/bin/python benchmarks/bench_memory.py [--frames 5000] [--run RUN]
+        [--max-voxels N] [--max-scene-voxels M] [--out FILE]
 
-Prints a table, writes benchmarks/results/bench_memory.json.
+Prints a table, writes benchmarks/results/bench_memory.json (with provenance).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
+import statistics
 import time
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
-from online3d.config import load_experiment, replace
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.synth.generate import SynthConfig, SynthScene
-from online3d.eval.evaluate import load_segmenter
-from online3d.models.perception.build import build_segmenter
+from online3d.eval.provenance import provenance
+from online3d.factory.runs import load_segmenter
+from online3d.fileio import atomic_write_json
 from online3d.perceiver import OnlinePerceiver
 
 ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "src/online3d/assets/semseg_synth_online_adapters"
+SCENE = (4, 0)  # SynthRooms seed and index of the streamed room
 
 
 def rss_mib() -> float:
@@ -41,34 +45,42 @@ def rss_mib() -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--run", help="online run folder (default: the config, untrained)")
-    ap.add_argument("--max-voxels", type=int, default=None, help="override N_max")
+    ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--run", default=str(SHIPPED), help="online run folder (default: shipped)")
+    ap.add_argument("--max-voxels", type=int, default=None, help="override N_max per level")
+    ap.add_argument("--max-scene-voxels", type=int, default=None, help="bound the fused map")
     ap.add_argument("--points", type=int, default=10000)
-    ap.add_argument("--every", type=int, default=100)
+    ap.add_argument("--every", type=int, default=250)
+    ap.add_argument("--at", default="100,1000,5000", help="frames to report latency at")
+    ap.add_argument("--window", type=int, default=50, help="steps per latency median")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/bench_memory.json"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.run:
-        model = load_segmenter(args.run)[0]
-        if args.max_voxels:  # the bound is a run-time setting of each adapter's memory
-            for adapter in model.adapters.point.values():
-                adapter.max_voxels = args.max_voxels
-    else:
-        cfg = load_experiment(ROOT / "configs/semseg_synth_online.json").model
-        if args.max_voxels:
-            cfg = replace(cfg, adapters=replace(cfg.adapters, max_voxels=args.max_voxels))
-        model = build_segmenter(cfg).eval()
+    at = sorted({int(x) for x in args.at.split(",") if int(x) <= args.frames})
+    model = load_segmenter(args.run)[0]
+    if args.max_voxels:  # the bound is a run-time setting of each adapter's memory
+        for adapter in model.adapters.point.values():
+            adapter.max_voxels = args.max_voxels
     n_max = {int(k): a.max_voxels for k, a in model.adapters.point.items()}
-    perceiver = OnlinePerceiver(model, PreprocessConfig(num_points=args.points))
-    # one loop of the room per 100 frames; the scene is revisited 20 times in 2000 frames
-    scene = SynthScene.sample(4, 0, SynthConfig(frames=args.frames, speed=(0.001, 0.2)))
-    rows = []
+    perceiver = OnlinePerceiver(
+        model, PreprocessConfig(num_points=args.points), max_scene_voxels=args.max_scene_voxels
+    )
+    # one loop of the room per ~100 frames; the scene is revisited again and again
+    scene = SynthScene.sample(*SCENE, SynthConfig(frames=args.frames, speed=(0.001, 0.2)))
+    rows, latency, lat_rows = [], [], []
     t0 = time.perf_counter()
-    for i, frame in enumerate(scene.frames(), start=1):
-        perceiver.step(frame)
-        if i % args.every == 0 or i == args.frames:
+    bar = tqdm(scene.frames(), total=args.frames, unit="frame", mininterval=5)
+    for i, frame in enumerate(bar, start=1):
+        latency.append(perceiver.step(frame).latency_ms)
+        if i in at:
+            win = latency[-args.window :]
+            lat_rows.append({
+                "frame": i, "median_ms": statistics.median(win),
+                "p90_ms": sorted(win)[int(0.9 * (len(win) - 1))], "window": len(win),
+                "fused_voxels": len(perceiver.fusion), "rss_mib": rss_mib(),
+            })  # fmt: skip
+        if i % args.every == 0 or i == args.frames or i in at:
             row = {
                 "frame": i,
                 "memory_voxels": {str(k): len(m) for k, m in perceiver.state.point_memory.items()},
@@ -78,24 +90,33 @@ def main() -> None:
             }
             rows.append(row)
             mem = " ".join(f"{v:>7}" for v in row["memory_voxels"].values())
-            print(
+            bar.write(
                 f"{i:>6} frames  memory {mem}  fused {row['fused_voxels']:>8}  "
-                f"rss {row['rss_mib']:8.1f} MiB  {row['seconds']:7.1f} s",
-                flush=True,
+                f"rss {row['rss_mib']:8.1f} MiB  step {statistics.median(latency[-50:]):6.1f} ms"
             )
     bounded = all(row["memory_voxels"][str(k)] <= n for row in rows for k, n in n_max.items())
     half = rows[len(rows) // 2]
     growth = rows[-1]["rss_mib"] - half["rss_mib"]
-    print(f"\nN_max per level {n_max}: bounded = {bounded}; RSS growth over the second half "
+    first = lat_rows[0]["median_ms"]
+    print(f"\nstep latency (median of the {args.window} steps ending at each frame):")
+    print(f"{'frame':>6} {'median':>9} {'p90':>9} {'/ first':>8} {'fused voxels':>13} {'RSS':>9}")
+    for r in lat_rows:
+        r["ratio_to_first"] = r["median_ms"] / first
+        print(f"{r['frame']:>6} {r['median_ms']:7.1f}ms {r['p90_ms']:7.1f}ms "
+              f"{r['ratio_to_first']:8.2f} {r['fused_voxels']:>13,} "
+              f"{r['rss_mib']:6.0f}MiB")  # fmt: skip
+    print(f"N_max per level {n_max}: bounded = {bounded}; RSS growth over the second half "
           f"{growth:+.1f} MiB")  # fmt: skip
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
+    atomic_write_json(args.out, {
         "benchmark": "memory", "frames": args.frames, "points": args.points, "n_max": n_max,
-        "bounded": bounded, "rss_growth_second_half_mib": growth, "rows": rows,
-        "scene": scene.name, "machine": platform.platform(),
-    }, indent=2))  # fmt: skip
-    print(f"wrote {out}")
+        "max_scene_voxels": args.max_scene_voxels, "bounded": bounded,
+        "rss_growth_second_half_mib": growth, "latency": lat_rows, "rows": rows,
+        "scene": scene.name,
+        "provenance": provenance(
+            [args.run], None, data_seeds={"synth_seed": SCENE[0], "synth_index": SCENE[1]}
+        ),
+    })  # fmt: skip
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -1,21 +1,25 @@
 """Benchmark: SynthRooms generation speed (one scene, 300 frames at 320x240, all files).
 
 Usage: ``.venv/bin/python benchmarks/bench_synth.py [--frames 300] [--scene 0]``. Prints a
-small table and writes ``benchmarks/results/bench_synth.json``. Target: at most 60 s.
+small table and writes ``benchmarks/results/bench_synth.json`` (atomically, with provenance).
+Target: at most 60 s.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from online3d.data.synth.generate import SynthConfig, SynthScene, write_scene
+from online3d.eval.provenance import provenance
+from online3d.fileio import atomic_write_json
 
 TARGET_S = 60.0
+SYNTH_SEED = 0
 
 
 def main() -> int:
@@ -26,7 +30,7 @@ def main() -> int:
     args = ap.parse_args()
     config = SynthConfig(frames=args.frames)
     t0 = time.perf_counter()
-    scene = SynthScene.sample(0, args.scene, config)
+    scene = SynthScene.sample(SYNTH_SEED, args.scene, config)
     t_layout = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         t1 = time.perf_counter()
@@ -61,9 +65,19 @@ def main() -> int:
         f"scene {scene.name} ({scene.room_type}, {len(scene.prims)} primitives, "
         f"{res['scene_points']} scene points, {size / 1e6:.1f} MB)"
     )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
+    res["provenance"] = provenance(
+        [],
+        None,
+        data_seeds={
+            "generator": "synthrooms",
+            "seed": SYNTH_SEED,
+            "scenes": {scene.name: {"seed": SYNTH_SEED, "index": args.scene}},
+            "config": {
+                k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()
+            },
+        },
+    )
+    atomic_write_json(args.out, res, indent=1)
     return 0 if res["pass"] else 1
 
 

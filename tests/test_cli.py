@@ -18,6 +18,12 @@ def test_shipped_checkpoints_exist():
         assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
 
 
+def test_shipped_asset_folders_are_named_after_their_config():
+    for run in (ONLINE_CHECKPOINT, DET_ONLINE_CHECKPOINT):
+        assert json.loads((run / "config.json").read_text())["name"] == run.name
+        assert (Path(__file__).resolve().parents[1] / "configs" / f"{run.name}.json").is_file()
+
+
 def test_run_on_the_real_fixture_writes_png_and_recording(tmp_path):
     out = tmp_path / "real"
     assert main(["run", "--scannet", str(REAL), "--out", str(out), "--points", "4000",

@@ -23,8 +23,7 @@ from online3d.config import (
 )
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.synth.generate import SynthConfig, SynthScene
-from online3d.models.perception.build import build_segmenter
-from online3d.models.perception.build_detector import build_detector
+from online3d.factory.models import build_detector, build_segmenter
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.perceiver import NonFiniteOutputError, OnlinePerceiver
 

@@ -114,6 +114,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", default=str(DET_ONLINE_CHECKPOINT), help="detector run")
     p.add_argument("--points", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
+    p.add_argument(
+        "--gravity",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="make the world z-up from the first 10 frames' surfaces and camera axes (auto: "
+        "on for 7-Scenes and TUM, off for ScanNet / .sens / SynthRooms, whose worlds are z-up); "
+        "the scene is reported in the aligned frame and summary.json records the transform",
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")
@@ -148,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run a sub-command. Errors about the user's input (files, configs, checkpoints, frames)
     end the program with their message; set ``ONLINE3D_DEBUG=1`` for the traceback."""
     args = build_parser().parse_args(argv)
+    # recorded in benchmark provenance: the command as the user typed it
+    args.command_line = ["online3d", *(sys.argv[1:] if argv is None else argv)]
     try:
         return _dispatch(args)
     except (ValueError, FileNotFoundError, KeyError) as e:
@@ -194,10 +204,79 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         return run_export_command(args)
     if args.command == "run":
-        from online3d.demo import run_stream_command
-
-        return run_stream_command(args)
+        return _run_sequence(args)
     raise AssertionError(args.command)
+
+
+def _run_sequence(args: argparse.Namespace) -> int:
+    """``online3d run``: stream a recorded sequence through the online perceiver.
+
+    As ``online3d.demo.run_stream_command``, plus gravity alignment: the reader is opened with
+    ``open_sequence(..., gravity=args.gravity)``, so the perceiver fuses (and scene.png /
+    stream.rrd show) the scene in the aligned world, and ``summary.json`` gets a ``gravity``
+    entry with the transform used (``T_align``: original world -> reported world).
+    """
+    from pathlib import Path
+
+    import torch
+
+    from online3d.data.readers import detect_format, open_sequence
+    from online3d.demo import _print_summary, run_perception
+    from online3d.fileio import atomic_write_json
+    from online3d.perceiver import OnlinePerceiver
+
+    torch.set_num_threads(args.threads)
+    kwargs = {"keyframe_interval": args.keyframe_interval} if args.keyframe_interval > 1 else {}
+    reader = open_sequence(args.input, gravity=args.gravity, **kwargs)
+    gravity = _gravity_record(reader, args.gravity, detect_format(args.input))
+    if not args.quiet:
+        print(f"gravity: {gravity['description']}")
+    det = args.detector if args.detector and Path(args.detector).exists() else None
+    perceivers = {
+        "online": OnlinePerceiver.from_checkpoint(
+            args.checkpoint, args.device, args.points, detector=det
+        )
+    }
+    out = Path(args.out)
+    summary = run_perception(
+        perceivers, reader, out, reader.name, progress=not args.quiet, total=len(reader)
+    )
+    summary["gravity"] = gravity
+    atomic_write_json(out / "summary.json", summary)  # run_perception's, plus the transform
+    _print_summary(summary, out)
+    return 0
+
+
+def _gravity_record(reader: object, mode: str, fmt: str) -> dict:
+    """The ``gravity`` entry of a run's summary.json: mode, whether the poses were aligned,
+    the 4x4 ``T_align`` (identity when not) and the estimate's details."""
+    from online3d.data.readers import GravityAligned
+
+    if not isinstance(reader, GravityAligned):
+        why = "--gravity off" if mode == "off" else f"auto: {fmt} worlds are taken as z-up"
+        return {
+            "mode": mode,
+            "applied": False,
+            "T_align": [[float(i == j) for j in range(4)] for i in range(4)],
+            "description": f"not aligned ({why}); scene in the sequence's own world frame",
+        }
+    record: dict = {"mode": mode, "applied": True}
+    est = reader.estimate
+    if est is not None:
+        record.update(est.to_dict())
+        floor = "floor at z = 0" if est.floor_height is not None else "no floor found"
+        desc = (
+            f"aligned from {est.frames} frame(s) by {est.method} "
+            f"({est.support} supporting normals, {est.prior_angle_deg:.1f} deg from the "
+            f"cameras' up, {floor}); scene in the aligned world (T_align @ T_wc)"
+        )
+        if est.note:
+            desc += f"; {est.note}"
+    else:
+        desc = "aligned with a given transform"
+    record["T_align"] = [[float(v) for v in row] for row in reader.T_align]
+    record["description"] = desc
+    return record
 
 
 if __name__ == "__main__":

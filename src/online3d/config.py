@@ -306,7 +306,10 @@ def load_experiment(path: str | Path) -> ExperimentConfig:
 
 
 def save_experiment(config: ExperimentConfig, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(config), indent=2) + "\n")
+    """Write a config as JSON, atomically (write-then-rename)."""
+    from online3d.fileio import atomic_write_text
+
+    atomic_write_text(path, json.dumps(to_dict(config), indent=2) + "\n")
 
 
 def replace(obj: T, **changes: Any) -> T:

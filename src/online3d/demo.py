@@ -10,7 +10,6 @@ labelled scene beside the ground truth and a rerun recording (``.rrd``) of the s
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -28,11 +27,12 @@ from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import sequence_boxes
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import voxel_ground_truth
+from online3d.fileio import atomic_write_json
 from online3d.perceiver import OnlinePerceiver
 
 ASSETS = Path(__file__).resolve().parent / "assets"
-ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online"
-DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online"
+ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online_adapters"
+DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online_adapters_long"
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
 DEMO_SPEED = (0.05, 0.2)
@@ -196,7 +196,7 @@ def run_perception(
     for panel, text in zip(panels, texts, strict=False):
         panel.text = text
     render_scene_views(panels, out_dir / "scene.png", title=title, view="both")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out_dir / "summary.json", summary, indent=2)
     return summary
 
 

@@ -14,7 +14,6 @@ the fused scene and the box history exactly as they were; so does an error insid
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from collections.abc import Mapping
@@ -28,6 +27,7 @@ import torch
 
 from online3d.data.frame import Frame, InvalidFrameError
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
+from online3d.factory.runs import load_detector, load_segmenter, test_preprocess
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.semantic_fusion import FusionSnapshot, SemanticFusion
 from online3d.models.perception.detector import Detector
@@ -175,9 +175,6 @@ class OnlinePerceiver:
         ``single_view``: use the runs' models without their adapters (online runs trained
         with ``train.adapters_only`` contain their single-view models unchanged).
         """
-        from online3d.eval.detection_eval import load_detector
-        from online3d.eval.evaluate import load_segmenter
-
         model = cfg = det = None
         if path is not None:
             model, cfg = load_segmenter(path, device, single_view)
@@ -186,9 +183,7 @@ class OnlinePerceiver:
             cfg = cfg or det_cfg
         if cfg is None:
             raise ValueError("from_checkpoint: give a segmenter run, a detector run or both")
-        from online3d.eval.sequences import eval_preprocess
-
-        pre = eval_preprocess(cfg.data.test, num_points)
+        pre = test_preprocess(cfg.data.test, num_points)
         return cls(model, pre, device, detector=det, max_scene_voxels=max_scene_voxels)
 
     def reset(self) -> None:
@@ -204,19 +199,7 @@ class OnlinePerceiver:
         if isinstance(frame, Frame):
             return frame
         if isinstance(frame, Mapping):
-            known = {f.name for f in dataclasses.fields(Frame)}
-            unknown = sorted(str(k) for k in frame if k not in known)
-            if unknown:
-                raise InvalidFrameError(
-                    f"frame dict has unknown fields {unknown}; a frame takes {sorted(known)}"
-                )
-            missing = [k for k in ("rgb", "depth", "K", "T_wc") if k not in frame]
-            if missing:
-                raise InvalidFrameError(f"frame dict lacks the required fields {missing}")
-            try:
-                return Frame(**frame)
-            except (TypeError, ValueError) as e:  # a field Frame could not even coerce
-                raise InvalidFrameError(f"frame dict: {e}") from e
+            return Frame.from_mapping(frame)  # InvalidFrameError for unknown / missing keys
         raise InvalidFrameError(
             f"step() takes a Frame or a mapping of Frame fields, got {type(frame).__name__}"
         )
@@ -260,9 +243,7 @@ class OnlinePerceiver:
         try:
             f = self._coerce(frame)
             index = f.index
-            inp = preprocess_frame(f, self.preprocess, None)
-            if len(inp.points) == 0:
-                raise InvalidFrameError(f"frame {f.name}: field 'depth': no valid depth pixel")
+            inp = preprocess_frame(f, self.preprocess, None, min_points=1)
         except InvalidFrameError as e:
             warnings.warn(f"online3d: skipped frame {index}: {e}", stacklevel=2)
             return self._scene(index, 0.0, skipped=True, reason=str(e))

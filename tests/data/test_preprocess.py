@@ -7,8 +7,7 @@ import torch
 
 from online3d.data.frame import Frame
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
-from online3d.geometry.camera import backproject_depth
-from online3d.models.point.fusion import project_to_pixels
+from online3d.geometry.camera import backproject_depth, project_to_pixels
 
 
 def frame(h: int = 24, w: int = 32, index: int = 3) -> Frame:

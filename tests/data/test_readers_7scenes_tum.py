@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from online3d.data.readers import ReaderError, SevenScenesReader, TumReader, open_sequence
+from online3d.data.readers import (
+    GravityAligned,
+    ReaderError,
+    SevenScenesReader,
+    TumReader,
+    detect_format,
+    open_sequence,
+)
 from online3d.data.readers.tum import interpolate_pose, quat_to_matrix, slerp
 
 
@@ -21,14 +28,14 @@ def _rotz(deg: float) -> np.ndarray:
 # ------------------------------------------------------------------------------ 7-Scenes
 
 
-def make_7scenes(seq: Path, n: int, h: int = 480, w: int = 640) -> None:
+def make_7scenes(seq: Path, n: int, h: int = 480, w: int = 640, color: str = "color.png") -> None:
     seq.mkdir(parents=True)
     for i in range(n):
         mm = np.full((h, w), 1500 + 100 * i, np.uint16)
         mm[0, :5] = 65535  # invalid
         Image.fromarray(mm).save(seq / f"frame-{i:06d}.depth.png")
         Image.fromarray(np.full((h, w, 3), (i * 30, 60, 90), np.uint8)).save(
-            seq / f"frame-{i:06d}.color.png"
+            seq / f"frame-{i:06d}.{color}", format="PNG" if color.endswith("png") else "JPEG"
         )
         T = np.eye(4)
         T[:3, 3] = (0.1 * i, 0, 0)
@@ -49,8 +56,16 @@ def test_7scenes_default_intrinsics_depth_and_pose(tmp_path):
         np.testing.assert_array_equal(f.depth[1:], np.float32(1500 + 100 * i) / np.float32(1000))
         assert f.T_wc[0, 3] == pytest.approx(0.1 * i)
         assert tuple(f.rgb[5, 5]) == (i * 30, 60, 90)
-    assert isinstance(open_sequence(seq, keyframe_interval=2), SevenScenesReader)
-    assert open_sequence(seq, keyframe_interval=2).frame_ids == [0, 2]
+    raw = open_sequence(seq, keyframe_interval=2, gravity="off")
+    assert isinstance(raw, SevenScenesReader) and raw.frame_ids == [0, 2]
+    np.testing.assert_array_equal(raw.pose(-1), raw.frame(1).T_wc)  # without decoding images
+    # 7-Scenes worlds are not z-up: by default the reader comes gravity-aligned
+    aligned = open_sequence(seq, keyframe_interval=2)
+    assert isinstance(aligned, GravityAligned) and isinstance(aligned.source, SevenScenesReader)
+    assert aligned.frame_ids == [0, 2] and len(aligned) == 2
+    for f, g in zip(raw, aligned, strict=True):
+        np.testing.assert_allclose(g.T_wc, aligned.T_align @ f.T_wc)
+        np.testing.assert_array_equal(g.depth, f.depth)
 
 
 def test_7scenes_k_override_resize_and_errors(tmp_path):
@@ -67,6 +82,34 @@ def test_7scenes_k_override_resize_and_errors(tmp_path):
         r.frame(1)
     (seq / "frame-000000.pose.txt").unlink()
     with pytest.raises(ReaderError, match=r"frame-000000\.pose\.txt: file not found"):
+        SevenScenesReader(seq, K=K)
+
+
+@pytest.mark.parametrize("color", ["color.jpg", "color.jpeg", "color.JPG"])
+def test_7scenes_jpeg_colour(tmp_path, color):
+    seq = tmp_path / "heads" / "seq-01"
+    make_7scenes(seq, 3, h=24, w=32, color=color)
+    assert detect_format(seq) == "7scenes"
+    r = open_sequence(seq, gravity="off", K=[[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]])
+    assert isinstance(r, SevenScenesReader) and len(r) == 3
+    for i, f in enumerate(r):
+        assert f.rgb.shape == (24, 32, 3)
+        assert np.abs(f.rgb.astype(int) - (i * 30, 60, 90)).max() <= 3  # JPEG, flat colour
+        np.testing.assert_array_equal(f.depth[1:], np.float32(1500 + 100 * i) / np.float32(1000))
+
+
+def test_7scenes_mixed_colour_and_missing_colour(tmp_path):
+    seq = tmp_path / "office" / "seq-03"
+    make_7scenes(seq, 3, h=6, w=8)
+    png = seq / "frame-000001.color.png"
+    Image.open(png).save(seq / "frame-000001.color.jpg", format="JPEG")
+    png.unlink()  # frame 1 has only a JPEG; frames 0 and 2 PNGs
+    K = [[8.0, 0, 3.5], [0, 8.0, 2.5], [0, 0, 1]]
+    r = SevenScenesReader(seq, K=K)
+    assert [tuple(f.rgb[3, 3]) for f in r][::2] == [(0, 60, 90), (60, 60, 90)]
+    assert np.abs(r.frame(1).rgb.astype(int) - (30, 60, 90)).max() <= 3
+    (seq / "frame-000001.color.jpg").unlink()
+    with pytest.raises(ReaderError, match=r"frame 1: no colour file .*frame-000001\.color\.png"):
         SevenScenesReader(seq, K=K)
 
 
@@ -152,10 +195,11 @@ def test_tum_default_k_and_open_sequence(tmp_path):
         w=640,
     )
     r = open_sequence(root)
-    assert isinstance(r, TumReader)
+    assert isinstance(r, GravityAligned) and isinstance(r.source, TumReader)  # TUM: not z-up
+    assert isinstance(open_sequence(root, gravity="off"), TumReader)
     np.testing.assert_array_equal(r.frame(0).K, [[525, 0, 319.5], [0, 525, 239.5], [0, 0, 1]])
     assert r.frame(0).depth[0, 0] == pytest.approx(1.0)
-    assert TumReader(root, depth_scale=1000.0, K=TUM_K).frame(0).depth[0, 0] == 5.0
+    assert TumReader(root, depth_scale=1000.0).frame(0).depth[0, 0] == 5.0  # 640x480: default K
     (root / "groundtruth.txt").unlink()
     with pytest.raises(ReaderError, match=r"groundtruth\.txt: file not found"):
         TumReader(root)

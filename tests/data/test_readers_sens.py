@@ -161,3 +161,73 @@ def test_corrupt_depth_and_bad_version(tmp_path):
         SensReader(path)
     with pytest.raises(ReaderError, match="file not found"):
         SensReader(tmp_path / "missing.sens")
+
+
+def _replace_depth(path: Path, frame: int, blob: bytes) -> None:
+    """Put ``blob`` in place of frame ``frame``'s depth data (and fix its size field)."""
+    _, at, c_bytes, d_bytes = SensReader(path)._offsets[frame]
+    data = path.read_bytes()
+    head = bytearray(data[:at])
+    head[at - 8 : at] = struct.pack("<Q", len(blob))  # depth_bytes, last field of the header
+    path.write_bytes(bytes(head) + data[at : at + c_bytes] + blob + data[at + c_bytes + d_bytes :])
+
+
+def test_zlib_bomb_depth_is_stopped_at_the_declared_size(tmp_path, monkeypatch):
+    path = tmp_path / "bomb.sens"
+    write_sens(path, make_frames(2))
+    expected = W * H * 2
+    # 64 MiB of zeros compress to ~64 KiB; the header declares a 16x12 depth image
+    _replace_depth(path, 1, zlib.compress(b"\x00" * (64 << 20), 9))
+    sizes = []
+    real = zlib.decompressobj
+
+    class Spy:
+        def __init__(self) -> None:
+            self.d = real()
+            self.eof = False
+
+        def decompress(self, data: bytes, max_length: int = 0) -> bytes:
+            out = self.d.decompress(data, max_length)
+            sizes.append(len(out))
+            self.eof = self.d.eof
+            return out
+
+    monkeypatch.setattr(zlib, "decompressobj", Spy)
+    r = SensReader(path)
+    r.frame(0)
+    with pytest.raises(ReaderError) as e:
+        r.frame(1)
+    msg = str(e.value)
+    assert str(path) in msg and "frame 1" in msg
+    assert "inflates to more than" in msg and f"16x12x2 = {expected}" in msg
+    assert max(sizes) <= expected + 1  # never inflated past the bound
+
+
+def test_short_and_truncated_zlib_depth_name_the_sizes(tmp_path):
+    path = tmp_path / "short.sens"
+    write_sens(path, make_frames(2))
+    expected = W * H * 2
+    _replace_depth(path, 0, zlib.compress(b"\x01" * (expected - 10)))
+    with pytest.raises(ReaderError, match=rf"short\.sens frame 0: depth has {expected - 10} bytes"):
+        SensReader(path).frame(0)
+    _replace_depth(path, 0, zlib.compress(b"\x01" * expected)[:-6])  # stream cut short
+    with pytest.raises(ReaderError, match=r"short\.sens frame 0: zlib depth data .* truncated"):
+        SensReader(path).frame(0)
+
+
+def test_size_fields_beyond_the_file_are_refused_before_reading(tmp_path):
+    path = tmp_path / "sizes.sens"
+    write_sens(path, make_frames(2))
+    _, at, _, _ = SensReader(path)._offsets[0]
+    data = bytearray(path.read_bytes())
+    data[at - 16 : at - 8] = struct.pack("<Q", 1 << 62)  # colour_bytes of frame 0
+    path.write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"frame 0 of 2 declares 4611686018427387904 colour"):
+        SensReader(path)
+    # a file that shrinks after the offset table was built is caught before the read too
+    path2 = tmp_path / "shrinks.sens"
+    write_sens(path2, make_frames(2))
+    r = SensReader(path2)
+    path2.write_bytes(path2.read_bytes()[: r._offsets[1][1] + 4])
+    with pytest.raises(ReaderError, match=r"shrinks\.sens: truncated \.sens file: frame 1 of 2"):
+        r.frame(1)

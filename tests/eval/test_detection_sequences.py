@@ -34,8 +34,8 @@ from online3d.eval.detection_eval import (
     sequence_boxes,
 )
 from online3d.eval.sequences import preprocess_all
+from online3d.factory.models import build_detector
 from online3d.models.heads.box_fusion import BoxFusion
-from online3d.models.perception.build_detector import build_detector
 from online3d.train.checkpoint import save_run
 
 PRE = PreprocessConfig(num_points=800)
@@ -201,13 +201,48 @@ def test_benchmark_command_writes_json_and_plots(
     assert data["results"]["online"]["len 5"]["mAP@0.5"] == 1.0
     assert (tmp_path / "res" / "det.png").stat().st_size > 1000
     assert (tmp_path / "res" / "det_map50.png").stat().st_size > 1000
+    first = data["methods"]
+    assert all({"preprocess", "provenance"} <= set(m) for m in first)
+    assert first[0]["preprocess"]["num_points"] == 400
     ns.method, ns.append = ["again:sv=sv"], True  # a row added to the saved table (with nulls)
     assert bench.run_detection_benchmark_command(ns) == 0
     data = json.loads((tmp_path / "res" / "det.json").read_text())
     assert list(data["results"]) == ["SV+fusion", "online", "again"]
+    assert data["methods"][:2] == first  # earlier rows (and their provenance) untouched
     assert data["results"]["again"] == data["results"]["SV+fusion"]
     with pytest.raises(SystemExit, match="KIND"):
         bench.parse_methods(["a:fast=run"])
+
+
+def test_benchmark_rows_use_their_runs_image_size(
+    scene: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    boxes = load_scene_boxes(_scene_dir(scene))
+    seen: dict[str, set] = {"small": set(), "native": set()}
+
+    class Spy(_PerfectDetector):
+        def __init__(self, run: str) -> None:
+            super().__init__(boxes, online=False)
+            self.run = run
+
+        def __call__(self, batch, state=None):  # noqa: ANN001, ANN204
+            seen[self.run].add(tuple(batch.images.shape[1:3]))
+            return batch
+
+    def load(run: str, device: str = "cpu"):  # noqa: ANN202
+        size = (40, 30) if run == "small" else None
+        test = PreprocessConfig(num_points=20000, image_size=size)
+        cfg = ExperimentConfig(task="detection", data=DataConfig(min_box_points=1, test=test))
+        return Spy(run), cfg
+
+    monkeypatch.setattr(bench, "load_detector", load)
+    methods = [Method("small", "small", "sv"), Method("native", "native", "sv")]
+    res = bench.run_detection_benchmark(methods, scene, PRE, progress=False)
+    assert seen == {"small": {(30, 40)}, "native": {(60, 80)}}  # (H, W)
+    assert [m["preprocess"]["image_size"] for m in res["methods"]] == [(40, 30), None]
+    assert all(m["preprocess"]["num_points"] == PRE.num_points for m in res["methods"])
+    for m in methods:  # same points, same ground truth: both perfect
+        assert res["results"][m.name]["1 seq"]["mAP@0.25"] == 1.0
 
 
 def test_eval_command_writes_metrics_of_a_checkpoint(scene: Path, tmp_path: Path) -> None:

@@ -96,3 +96,101 @@ def test_append_adds_rows_and_refuses_another_protocol(root, monkeypatch, tmp_pa
     with pytest.raises(SystemExit, match="num_points"):
         run(["D:sv=sv"], points=500)
     assert list(json.loads((tmp_path / "b.json").read_text())["results"]) == ["A", "B", "C"]
+
+
+class SizeSpy(Oracle):
+    """An oracle that records the image size (W, H) of every batch it is given."""
+
+    def __init__(self) -> None:
+        super().__init__(online=False)
+        self.sizes: set[tuple[int, int]] = set()
+
+    def forward(self, batch, state=None) -> SegmenterOutput:
+        self.sizes.add((int(batch.images.shape[2]), int(batch.images.shape[1])))
+        return super().forward(batch, state)
+
+
+def _run_config(image_size, num_points=20000):
+    from online3d.config import DataConfig, ExperimentConfig
+    from online3d.data.preprocess import PreprocessConfig
+
+    test = PreprocessConfig(num_points=num_points, image_size=image_size)
+    return ExperimentConfig(data=DataConfig(test=test))
+
+
+def test_each_row_uses_its_runs_preprocessing_with_the_tables_points(root, monkeypatch, tmp_path):
+    spies = {"small": SizeSpy(), "big": SizeSpy(), "native": SizeSpy()}
+    cfgs = {"small": _run_config((32, 24)), "big": _run_config([96, 72], num_points=5000),
+            "native": _run_config(None)}  # fmt: skip
+    monkeypatch.setattr(bench, "load_segmenter", lambda run, device="cpu": (spies[run], cfgs[run]))
+    args = argparse.Namespace(
+        method=["S:sv=small", "B:sv=big", "N:sv=native"], data=str(root), points=700,
+        max_scenes=None, keyframe_interval=1, out=str(tmp_path / "b"), device="cpu",
+        threads=1, quiet=True, append=False,
+    )  # fmt: skip
+    assert bench.run_benchmark_command(args) == 0
+    assert spies["small"].sizes == {(32, 24)}
+    assert spies["big"].sizes == {(96, 72)}
+    assert spies["native"].sizes == {(64, 48)}  # the data's own resolution
+    res = json.loads((tmp_path / "b.json").read_text())
+    rows = {m["name"]: m for m in res["methods"]}
+    assert rows["S"]["preprocess"]["image_size"] == [32, 24]
+    assert rows["B"]["preprocess"]["image_size"] == [96, 72]
+    assert rows["N"]["preprocess"]["image_size"] is None
+    # the table's number of points, not the runs' own 20000 / 5000
+    assert res["num_points"] == 700
+    assert all(m["preprocess"]["num_points"] == 700 for m in res["methods"])
+    for name in "SBN":  # the same points scored: every oracle row is perfect
+        assert res["results"][name]["1 seq"]["mIoU"] == pytest.approx(1.0)
+
+
+def test_rows_record_provenance_and_append_keeps_earlier_rows(root, monkeypatch, tmp_path):
+    from online3d.config import ExperimentConfig
+    from online3d.eval.provenance import sha256_file
+    from online3d.train.checkpoint import save_run
+
+    run = tmp_path / "run_sv"
+    save_run(run, nn.Linear(2, 2), ExperimentConfig(name="stub_run"))
+    models = {str(run): Oracle(False), "bad": Oracle(False, noise=True)}
+    monkeypatch.setattr(bench, "load_segmenter", lambda r, device="cpu": (models[r], None))
+
+    def call(methods, append):
+        args = argparse.Namespace(
+            method=methods, data=str(root), points=600, max_scenes=None, keyframe_interval=1,
+            out=str(tmp_path / "t"), device="cpu", threads=1, quiet=True, append=append,
+            command_line=["online3d", "benchmark", "--method", *methods],
+        )  # fmt: skip
+        assert bench.run_benchmark_command(args) == 0
+        return json.loads((tmp_path / "t.json").read_text())
+
+    first = call([f"A:sv={run}"], append=False)
+    prov = first["methods"][0]["provenance"]
+    assert prov["runs"][str(run)]["config"]["name"] == "stub_run"
+    assert prov["runs"][str(run)]["weights"] == {
+        "model.safetensors": sha256_file(run / "model.safetensors")
+    }
+    assert prov["data"]["seed"] == 5 and prov["data"]["path"] == str(root)
+    assert prov["command"] == ["online3d", "benchmark", "--method", f"A:sv={run}"]
+    assert prov["machine"]["torch_threads"] == 1
+    assert {"git", "software", "timestamp"} <= set(prov)
+    second = call(["B:sv=bad"], append=True)
+    assert [m["name"] for m in second["methods"]] == ["A", "B"]
+    assert second["methods"][0] == first["methods"][0]  # untouched, timestamp included
+    assert second["methods"][1]["provenance"]["runs"]["bad"]["config"] is None
+    assert second["methods"][1]["provenance"]["command"][-1] == "B:sv=bad"
+
+
+def test_append_refuses_a_table_changed_meanwhile(tmp_path):
+    out = tmp_path / "t"
+    bench.save_result(out, {"methods": [], "results": {}})
+    earlier, digest = bench.read_for_append(out)
+    assert earlier == {"methods": [], "results": {}} and digest is not None
+    (tmp_path / "t.json").write_text('{"methods": [{"name": "other"}], "results": {}}')
+    with pytest.raises(SystemExit, match="changed while this benchmark ran"):
+        bench.save_result(out, {"methods": [], "results": {"x": 1}}, True, digest)
+    assert "other" in (tmp_path / "t.json").read_text()
+    bench.save_result(out, {"methods": [], "results": {}}, True, bench._digest(tmp_path / "t.json"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.json"]
+    (tmp_path / "t.json").write_text("[1, 2]")
+    with pytest.raises(SystemExit, match="not a benchmark result"):
+        bench.read_for_append(out)

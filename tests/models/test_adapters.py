@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.image_adapter import (
     ImageMemoryAdapter,
     MemoryTo2DAdapter,
@@ -11,7 +12,7 @@ from online3d.models.adapters.image_adapter import (
 )
 from online3d.models.adapters.memory import PointMemory
 from online3d.models.adapters.point_adapter import PointMemoryAdapter
-from online3d.models.point.fusion import project_to_pixels, sample_image_features
+from online3d.models.point.fusion import sample_image_features
 from online3d.sparse import make_sparse
 
 

@@ -17,9 +17,9 @@ from online3d.config import (
     to_dict,
 )
 from online3d.data.preprocess import Batch
+from online3d.factory.models import build_detector
 from online3d.geometry.boxes import box_iou_3d
 from online3d.geometry.voxel import voxelize_points
-from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.models.point.sparse_resnet import SparseResNet, sparse_resnet_small_config
 from online3d.sparse import make_sparse, world_coords

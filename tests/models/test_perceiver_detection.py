@@ -10,8 +10,8 @@ from online3d.config import detector_adapter_config, detector_small_config
 from online3d.data.preprocess import PreprocessConfig, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.eval.detection_eval import run_detector_sequence
+from online3d.factory.models import build_detector
 from online3d.models.heads.box_fusion import BoxFusion
-from online3d.models.perception.build_detector import build_detector
 from online3d.perceiver import OnlinePerceiver
 
 PRE = PreprocessConfig(num_points=3000)

@@ -13,7 +13,7 @@ import torch
 from online3d.config import AdapterConfig, ImageNetConfig, SegmenterConfig
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene
-from online3d.models.perception.build import build_segmenter
+from online3d.factory.models import build_segmenter
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.perceiver import OnlinePerceiver
 

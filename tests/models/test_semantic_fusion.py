@@ -80,7 +80,7 @@ def test_snapshots_never_change_and_prepare_changes_nothing():
     state = f.state_dict()
     upd = f.prepare(*frames[2])
     for a, b in zip(f.state_dict().values(), state.values(), strict=True):
-        assert torch.equal(a, b)  # prepare alone changed nothing
+        assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b  # nothing changed
     f.commit(upd)
     for fr in frames[3:]:
         f.update(*fr)
@@ -104,7 +104,11 @@ def test_state_dict_round_trip_continues_identically():
         a.update(*fr)
         b.update(*fr)
     for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
-        assert torch.equal(x, y)
+        assert torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y
+    old = a.state_dict()
+    del old["key_layout"]  # a state saved before the key packing changed
+    with pytest.raises(ValueError, match="packed"):
+        b.load_state_dict(old)
     bad = a.state_dict()
     bad["keys"] = torch.cat([bad["keys"][:1], bad["keys"][:-1]])
     with pytest.raises(ValueError, match="duplicate"):

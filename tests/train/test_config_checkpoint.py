@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from online3d.config import ConfigError, ExperimentConfig, from_dict, load_experiment, to_dict
-from online3d.models.perception.build import build_segmenter
+from online3d.factory.models import build_segmenter
 from online3d.train.checkpoint import (
     CheckpointError,
     atomic_write,
@@ -85,7 +85,7 @@ def test_sv_checkpoint_loads_into_online_model_after_move(tmp_path):
 def test_export_halves_weights_and_keeps_outputs(tmp_path):
     from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
     from online3d.data.synth.generate import SynthConfig, SynthScene
-    from online3d.eval.evaluate import load_segmenter
+    from online3d.factory.runs import load_segmenter
     from online3d.train.export import export_run
 
     cfg = load_experiment(CONFIGS[0].parent / "semseg_synth_sv.json")

@@ -23,14 +23,14 @@ from online3d.config import (
 from online3d.data.dataset import SceneBoxes, SceneFrames, list_scenes, load_scene_boxes
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.synth.generate import SynthConfig, generate_dataset
-from online3d.models.perception.build_detector import build_detector
+from online3d.factory.models import build_detector
+from online3d.train.augment import random_world_transform
 from online3d.train.detection import (
     augment_with_boxes,
     observed_targets,
     train_detection,
     transform_boxes,
 )
-from online3d.train.semseg import random_world_transform
 
 
 @pytest.fixture(scope="module")

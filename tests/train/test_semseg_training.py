@@ -19,8 +19,8 @@ from online3d.config import (
 )
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene, generate_dataset
-from online3d.eval.evaluate import load_segmenter
-from online3d.models.perception.build import build_segmenter
+from online3d.factory.models import build_segmenter
+from online3d.factory.runs import load_segmenter
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.train.semseg import train_semseg
 

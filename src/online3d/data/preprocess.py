@@ -8,6 +8,7 @@ on the sampling settings.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -15,7 +16,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from online3d.data.frame import Frame
+from online3d.data.frame import Frame, InvalidFrameError
+from online3d.geometry.camera import pixels_to_world
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,26 @@ class PreprocessConfig:
     min_depth: float = 0.1
     max_depth: float = 8.0
     image_size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        n = self.num_points
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"PreprocessConfig: num_points must be a positive int, got {n!r}")
+        lo, hi = float(self.min_depth), float(self.max_depth)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise ValueError(
+                "PreprocessConfig: need finite 0 <= min_depth < max_depth (metres), got "
+                f"min_depth={self.min_depth!r}, max_depth={self.max_depth!r}"
+            )
+        if self.image_size is not None:
+            size = tuple(self.image_size)
+            if len(size) != 2 or not all(
+                isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in size
+            ):
+                raise ValueError(
+                    "PreprocessConfig: image_size must be None or (W, H) positive ints, got "
+                    f"{self.image_size!r}"
+                )
 
 
 @dataclass
@@ -67,23 +89,46 @@ class FrameInput:
 
 
 def preprocess_frame(
-    frame: Frame, config: PreprocessConfig, rng: np.random.Generator | None = None
+    frame: Frame,
+    config: PreprocessConfig,
+    rng: np.random.Generator | None = None,
+    *,
+    min_points: int = 0,
 ) -> FrameInput:
     """Sample the frame's valid pixels, lift them to world points and gather their labels.
 
     Args:
-        frame: a validated frame.
+        frame: a validated frame (a :class:`Frame`, whose construction validated it).
         config: sampling settings.
         rng: random generator for the sample; ``None`` gives a deterministic sample
             (seeded by the frame index), as used by evaluation and streaming.
+        min_points: refuse frames with fewer valid depth pixels (depth strictly between
+            ``config.min_depth`` and ``config.max_depth``) than this; 0 (default) accepts
+            any frame. Streaming passes 1.
 
     Returns:
-        The frame's :class:`FrameInput` (CPU tensors). A frame without any valid depth gives
-        zero points; callers decide whether to skip it.
+        The frame's :class:`FrameInput` (CPU tensors). With ``min_points=0`` a frame without
+        any valid depth gives zero points; callers decide whether to skip it.
+
+    Raises:
+        InvalidFrameError: ``frame`` is not a :class:`Frame`, or has fewer than
+            ``min_points`` valid depth pixels (the message names the frame and the range).
     """
+    if not isinstance(frame, Frame):
+        raise InvalidFrameError(
+            f"preprocess_frame: expected a Frame, got {type(frame).__name__}; build one with "
+            "Frame(...) or Frame.from_mapping(...), which validates it"
+        )
     depth = frame.depth
     valid = (depth > config.min_depth) & (depth < config.max_depth)
     flat = np.flatnonzero(valid)
+    if len(flat) < min_points:
+        measured = int(np.count_nonzero(depth > 0))
+        raise InvalidFrameError(
+            f"frame {frame.name}: field 'depth': {len(flat)} valid depth pixel(s) in "
+            f"({config.min_depth:g}, {config.max_depth:g}) m, need at least {min_points} "
+            f"({measured} of {depth.size} pixels have a measurement); nothing to perceive"
+        )
     if rng is None:
         rng = np.random.default_rng(frame.index)
     if len(flat) > config.num_points:
@@ -92,8 +137,7 @@ def preprocess_frame(
     v, u = np.divmod(flat, frame.width)
     z = depth.reshape(-1)[flat].astype(np.float64)
     K, T = frame.K, frame.T_wc
-    cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    world = cam @ T[:3, :3].T + T[:3, 3]
+    world = pixels_to_world(u, v, z, K, T)
     colors = frame.rgb.reshape(-1, 3)[flat].astype(np.float32) / 255.0
     image, K_img = frame.rgb, K
     if config.image_size is not None and tuple(config.image_size) != (frame.width, frame.height):

@@ -3,12 +3,22 @@
 
 Rows are checkpoints: an offline model (point-only, trained on reconstructed scenes, run on
 each sequence's concatenated points), MkNet-SV, MkNet-SV + adapters and ablations.
+
+Every row uses its own run's evaluation preprocessing (``data.test`` of its config: image
+size, depth range) with the table's common number of points per frame, and records it
+(``methods[i]["preprocess"]``) with its provenance (``methods[i]["provenance"]``: commit,
+config, weights hashes, data seeds, versions, machine, command line, time; see
+:mod:`online3d.eval.provenance`). ``--append`` keeps the earlier rows as they were written.
+Results are written atomically (:mod:`online3d.fileio`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,14 +30,17 @@ from online3d.data.classes import SCANNET20
 from online3d.data.dataset import list_scenes
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
 from online3d.data.readers import ScanNetExportReader
-from online3d.eval.evaluate import load_segmenter
+from online3d.eval.provenance import provenance
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import (
-    preprocess_all,
+    eval_preprocess,
+    preprocess_many,
     run_segmenter_sequence,
     score_fusion,
     split_sequences,
 )
+from online3d.factory.runs import load_segmenter
+from online3d.fileio import atomic_write_json
 from online3d.models.heads.semantic_fusion import SemanticFusion
 from online3d.models.perception.segmenter import SemanticSegmenter
 
@@ -72,6 +85,33 @@ def _offline_sequence(
     return score_fusion(fusion, inputs, model.num_classes, fusion_voxel)
 
 
+def method_preprocess(config: Any, table: PreprocessConfig) -> PreprocessConfig:
+    """The preprocessing of one row: its run's ``data.test`` (image size, depth range) with
+    the table's ``num_points``. A loader that gives no config (a stub) gets ``table``."""
+    data = getattr(config, "data", None)
+    if data is None:
+        return eval_preprocess(table)
+    return eval_preprocess(data.test, table.num_points)
+
+
+def method_rows(
+    methods: Sequence[Method],
+    preprocess: dict[str, PreprocessConfig],
+    data_root: str | Path,
+    command: Sequence[str] | None = None,
+) -> list[dict[str, Any]]:
+    """The ``methods`` entries of a result: name, run, kind, the row's preprocessing and its
+    provenance (:func:`online3d.eval.provenance.provenance` of the row's run)."""
+    return [
+        {
+            **dataclasses.asdict(m),
+            "preprocess": dataclasses.asdict(preprocess[m.name]),
+            "provenance": provenance([m.run], data_root, command),
+        }
+        for m in methods
+    ]
+
+
 def run_benchmark(
     methods: list[Method],
     data_root: str | Path,
@@ -81,15 +121,24 @@ def run_benchmark(
     device: str = "cpu",
     progress: bool = True,
     fusion_voxel: float = 0.02,
+    command: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Every method on every setting; returns metrics per (method, setting)."""
+    """Every method on every setting; returns metrics per (method, setting).
+
+    Args:
+        preprocess: the table's sampling: every row uses its ``num_points``; the rest (image
+            size, depth range) comes from each run's ``data.test`` (:func:`method_preprocess`).
+        command: the command line recorded in each row's provenance (default ``sys.argv``).
+    """
     scenes = list_scenes(data_root, max_scenes)
     models = {}
+    pres: dict[str, PreprocessConfig] = {}
     for m in methods:
-        model, _ = load_segmenter(m.run, device)
+        model, cfg = load_segmenter(m.run, device)
         if m.kind == "online" and not model.online:
             raise ValueError(f"{m.name}: {m.run} has no adapters but is listed as online")
         models[m.name] = model
+        pres[m.name] = method_preprocess(cfg, preprocess)
     num_classes = next(iter(models.values())).num_classes
     cms = {(m.name, s[0]): ConfusionMatrix(num_classes) for m in methods for s in SETTINGS}
     t0 = time.perf_counter()
@@ -97,9 +146,10 @@ def run_benchmark(
     bar = tqdm(total=total, desc="benchmark", disable=not progress)
     for scene in scenes:
         reader = ScanNetExportReader(scene, keyframe_interval=keyframe_interval)
-        inputs = preprocess_all(reader, preprocess)
+        per_pre = preprocess_many(reader, pres.values())
         for m in methods:
             model = models[m.name]
+            inputs = per_pre[pres[m.name]]
             cached = None
             if m.kind == "sv":  # per-frame scores do not depend on the split: compute once
                 with torch.no_grad():
@@ -126,7 +176,7 @@ def run_benchmark(
         "scenes": [s.name for s in scenes],
         "num_points": preprocess.num_points,
         "columns": [s[0] for s in SETTINGS],
-        "methods": [m.__dict__ for m in methods],
+        "methods": method_rows(methods, pres, data_root, command),
         "seconds": time.perf_counter() - t0,
         "results": {
             m.name: {s[0]: cms[(m.name, s[0])].to_dict(names) for s in SETTINGS} for m in methods
@@ -174,15 +224,57 @@ def merge_results(old: dict[str, Any], new: dict[str, Any], where: str) -> dict[
     return merged
 
 
+def _digest(path: Path) -> str | None:
+    """SHA-256 of a file's bytes, or None when it does not exist."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return None
+
+
+def read_for_append(out: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """The earlier result at ``out`` (``.json``) and the SHA-256 of its bytes, or
+    ``(None, None)`` when there is none yet (pass the digest to :func:`save_result`)."""
+    path = out.with_suffix(".json")
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        return None, None
+    try:
+        data = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SystemExit(f"--append: {path} is not valid JSON ({e}); move it away") from None
+    if not isinstance(data, dict) or not isinstance(data.get("methods"), list):
+        raise SystemExit(
+            f"--append: {path} is not a benchmark result (no 'methods' list); move it away"
+        )
+    return data, hashlib.sha256(raw).hexdigest()
+
+
 def load_for_append(out: Path) -> dict[str, Any] | None:
     """The earlier result at ``out`` (``.json``), or ``None`` when there is none yet."""
+    return read_for_append(out)[0]
+
+
+def save_result(
+    out: Path, result: dict[str, Any], append: bool = False, read_digest: str | None = None
+) -> Path:
+    """Write ``result`` to ``out.json`` atomically (a kill leaves the old table or the new).
+
+    With ``append``, the file must still be what :func:`read_for_append` read
+    (``read_digest``; None: it did not exist): a table changed by another process meanwhile
+    is not overwritten, so no row is lost.
+
+    Raises:
+        SystemExit: the file changed since it was read.
+    """
     path = out.with_suffix(".json")
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"--append: {path} is not valid JSON ({e}); move it away") from None
+    if append and _digest(path) != read_digest:
+        raise SystemExit(
+            f"--append: {path} changed while this benchmark ran (another process wrote it); "
+            "nothing was written: run this --append again to add the rows to the new table"
+        )
+    return atomic_write_json(path, result, indent=2)
 
 
 def parse_methods(specs: list[str]) -> list[Method]:
@@ -205,20 +297,23 @@ def parse_methods(specs: list[str]) -> list[Method]:
 
 
 def run_benchmark_command(args: Any) -> int:
+    """``online3d benchmark --task semseg`` from the parsed arguments (data, method, points,
+    max_scenes, keyframe_interval, out, append, device, threads, quiet; ``command_line``
+    optional, recorded in the provenance, default ``sys.argv``)."""
     methods = parse_methods(args.method)
     torch.set_num_threads(args.threads)
     pre = PreprocessConfig(num_points=args.points)
     out = Path(args.out)
-    earlier = load_for_append(out) if args.append else None
+    earlier, digest = read_for_append(out) if args.append else (None, None)
     result = run_benchmark(methods, args.data, pre, args.max_scenes, args.keyframe_interval,
-                           args.device, progress=not args.quiet)  # fmt: skip
+                           args.device, progress=not args.quiet,
+                           command=getattr(args, "command_line", None))  # fmt: skip
     if earlier is not None:
         result = merge_results(earlier, result, str(out.with_suffix(".json")))
     table = format_benchmark(result)
     print(table)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result["table"] = table
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2))
+    save_result(out, result, args.append, digest)
     from online3d.viz.plots import plot_benchmark
 
     plot_benchmark(

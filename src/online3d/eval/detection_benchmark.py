@@ -5,14 +5,16 @@ sequence scored (AP@0.25 / AP@0.5) against the boxes of the objects it observed.
 Rows are checkpoints: an offline detector (point-only, stage 0, run once on each sequence's
 concatenated points), FCAF3D-SV (frame by frame + box fusion) and FCAF3D-SV + adapters
 (online, memory + box fusion). The settings, the method rows and the splits are those of the
-semseg benchmark (:mod:`online3d.eval.benchmark`).
+semseg benchmark (:mod:`online3d.eval.benchmark`), and so are the per-row preprocessing (the
+run's ``data.test`` with the table's points per frame), the per-row provenance and the atomic,
+append-safe writing of the results.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,16 @@ from online3d.data.classes import SCANNET18
 from online3d.data.dataset import list_scenes, load_scene_boxes
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.readers import ScanNetExportReader
-from online3d.eval.benchmark import SETTINGS, Method, load_for_append, merge_results, parse_methods
+from online3d.eval.benchmark import (
+    SETTINGS,
+    Method,
+    merge_results,
+    method_preprocess,
+    method_rows,
+    parse_methods,
+    read_for_append,
+    save_result,
+)
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import (
     json_safe,
@@ -33,11 +44,15 @@ from online3d.eval.detection_eval import (
     run_offline_sequence,
     sequence_boxes,
 )
-from online3d.eval.sequences import preprocess_all, split_sequences
+from online3d.eval.sequences import preprocess_many, split_sequences
 
 
-def _load_models(methods: list[Method], device: str) -> tuple[dict[str, Any], int]:
+def _load_models(
+    methods: list[Method], device: str, table: PreprocessConfig
+) -> tuple[dict[str, Any], int, dict[str, PreprocessConfig]]:
+    """Models, the first run's ``min_box_points`` and each row's preprocessing."""
     models: dict[str, Any] = {}
+    pres: dict[str, PreprocessConfig] = {}
     min_points = None
     for m in methods:
         model, cfg = load_detector(m.run, device)
@@ -49,9 +64,10 @@ def _load_models(methods: list[Method], device: str) -> tuple[dict[str, Any], in
                 "detector"
             )
         models[m.name] = model
+        pres[m.name] = method_preprocess(cfg, table)
         min_points = cfg.data.min_box_points if min_points is None else min_points
     assert min_points is not None
-    return models, min_points
+    return models, min_points, pres
 
 
 def run_detection_benchmark(
@@ -65,16 +81,19 @@ def run_detection_benchmark(
     min_box_points: int | None = None,
     score_threshold: float = 0.01,
     label_map: str | None = None,
+    command: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Every method on every setting of :data:`online3d.eval.benchmark.SETTINGS`.
 
     Args:
         methods: rows (checkpoint folders of detection runs).
         data_root: folder of validation scenes (ScanNet layout with boxes).
-        preprocess: per-frame point sampling.
+        preprocess: the table's sampling: every row uses its ``num_points``; the rest (image
+            size, depth range) comes from each run's ``data.test``.
         min_box_points: points of a sequence on an object for its box to count (default: the
             first method's ``data.min_box_points``).
         score_threshold: per-frame box decoding threshold.
+        command: the command line recorded in each row's provenance (default ``sys.argv``).
 
     Returns:
         ``{"task": "detection", "columns", "methods", "scenes", "results": {method: {setting:
@@ -83,7 +102,7 @@ def run_detection_benchmark(
     if not methods:
         raise ValueError("run_detection_benchmark: no methods")
     scenes = list_scenes(data_root, max_scenes)
-    models, cfg_points = _load_models(methods, device)
+    models, cfg_points, pres = _load_models(methods, device, preprocess)
     min_pts = cfg_points if min_box_points is None else min_box_points
     num_classes = next(iter(models.values())).num_classes
     evs = {(m.name, s[0]): DetectionEvaluator(num_classes) for m in methods for s in SETTINGS}
@@ -93,14 +112,16 @@ def run_detection_benchmark(
     for scene in scenes:
         reader = ScanNetExportReader(scene, label_map=label_map,
                                      keyframe_interval=keyframe_interval)  # fmt: skip
-        inputs = preprocess_all(reader, preprocess)
+        per_pre = preprocess_many(reader, pres.values())
+        n_frames = len(next(iter(per_pre.values())))
         boxes = load_scene_boxes(scene, label_map)
-        splits = {label: split_sequences(len(inputs), mode, value)
+        splits = {label: split_sequences(n_frames, mode, value)
                   for label, mode, value in SETTINGS}  # fmt: skip
         for label, seqs in splits.items():
             sequences[label] += len(seqs)
         for m in methods:
             model = models[m.name]
+            inputs = per_pre[pres[m.name]]
             cached = None
             if m.kind == "sv":  # per-frame boxes do not depend on the split: decode once
                 cached, _ = predict_frames(
@@ -131,7 +152,7 @@ def run_detection_benchmark(
         "classes": list(SCANNET18[:num_classes]),
         "columns": [s[0] for s in SETTINGS],
         "sequences": sequences,
-        "methods": [m.__dict__ for m in methods],
+        "methods": method_rows(methods, pres, data_root, command),
         "seconds": time.perf_counter() - t0,
         "results": {
             m.name: {s[0]: evs[(m.name, s[0])].compute() for s in SETTINGS} for m in methods
@@ -168,22 +189,23 @@ def _plot(result: dict[str, Any], key: str, path: Path) -> None:
 
 def run_detection_benchmark_command(args: Any) -> int:
     """``online3d benchmark --task detection``: the argparse namespace of the semseg benchmark
-    (data, method, points, max_scenes, keyframe_interval, out, device, threads, quiet)."""
+    (data, method, points, max_scenes, keyframe_interval, out, append, device, threads, quiet;
+    ``command_line`` optional)."""
     methods = parse_methods(list(args.method or []))
     torch.set_num_threads(args.threads)
     pre = PreprocessConfig(num_points=args.points)
     out = Path(args.out)
-    earlier = load_for_append(out) if args.append else None
+    earlier, digest = read_for_append(out) if args.append else (None, None)
     result = run_detection_benchmark(methods, args.data, pre, args.max_scenes,
                                      args.keyframe_interval, args.device,
-                                     progress=not args.quiet)  # fmt: skip
+                                     progress=not args.quiet,
+                                     command=getattr(args, "command_line", None))  # fmt: skip
     if earlier is not None:
         result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
     table = format_detection_benchmark(result)
     print(table)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result["table"] = table
-    out.with_suffix(".json").write_text(json.dumps(json_safe(result), indent=2))
+    save_result(out, json_safe(result), args.append, digest)
     png25 = out.with_suffix(".png")
     png50 = out.with_name(out.name + "_map50.png")
     _plot(result, "mAP@0.25", png25)

@@ -30,17 +30,12 @@ from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.sequences import eval_preprocess, preprocess_all
+from online3d.factory.runs import load_detector
 from online3d.models.heads.box_fusion import BoxFusion
-from online3d.models.perception.build_detector import build_detector
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import (
-    ADAPTER_PREFIX,
-    WEIGHTS_NAME,
     atomic_write,
-    load_config,
-    load_weights,
     resolve_run,
-    single_view_config,
 )
 
 FramePrediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -60,27 +55,6 @@ class SequenceDetections(NamedTuple):
     scores: torch.Tensor
     classes: torch.Tensor
     latencies: list[float]
-
-
-def load_detector(
-    run: str | Path, device: str = "cpu", single_view: bool = False
-) -> tuple[Detector, ExperimentConfig]:
-    """Build the detector of a run folder and load its weights (eval mode).
-
-    ``single_view``: the run's detector without its adapters (see ``load_segmenter``).
-    """
-    run_dir = resolve_run(run)
-    cfg = load_config(run_dir)
-    if cfg.task != "detection" or cfg.detector is None:
-        raise ValueError(
-            f"{run_dir}: task {cfg.task!r} is not detection (or its config has no 'detector')"
-        )
-    if single_view:
-        cfg = single_view_config(cfg, run_dir)
-        assert cfg.detector is not None
-    model = build_detector(cfg.detector)
-    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=ADAPTER_PREFIX if single_view else None)
-    return model.to(device).eval(), cfg
 
 
 def _empty() -> FramePrediction:

@@ -27,36 +27,12 @@ from online3d.eval.sequences import (
     preprocess_all,
     run_segmenter_sequence,
 )
-from online3d.models.perception.build import build_segmenter
+from online3d.factory.runs import load_segmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.train.checkpoint import (
-    ADAPTER_PREFIX,
-    WEIGHTS_NAME,
     atomic_write,
-    load_config,
-    load_weights,
     resolve_run,
-    single_view_config,
 )
-
-
-def load_segmenter(
-    run: str | Path, device: str = "cpu", single_view: bool = False
-) -> tuple[SemanticSegmenter, Any]:
-    """Build the model of a run folder and load its weights (eval mode).
-
-    ``single_view``: the run's model without its adapters (an online run trained with
-    ``train.adapters_only`` holds its single-view model unchanged).
-    """
-    run_dir = resolve_run(run)
-    cfg = load_config(run_dir)
-    if cfg.task != "semseg":
-        raise ValueError(f"{run_dir}: task {cfg.task!r} is not semantic segmentation")
-    if single_view:
-        cfg = single_view_config(cfg, run_dir)
-    model = build_segmenter(cfg.model)
-    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=ADAPTER_PREFIX if single_view else None)
-    return model.to(device).eval(), cfg
 
 
 def evaluate_segmenter(

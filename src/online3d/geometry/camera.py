@@ -8,6 +8,7 @@ integer coordinates: pixel column ``u`` of row ``v`` sees the ray through
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from online3d.data.frame import Frame
 
@@ -41,6 +42,26 @@ def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
+def pixels_to_world(
+    u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray, T_wc: np.ndarray | None = None
+) -> np.ndarray:
+    """Lift pixels with their depth to 3D: the one back-projection of the project.
+
+    Args:
+        u, v: (N,) pixel column and row (centres at integers).
+        z: (N,) depth along the optical axis, metres.
+        K: (3, 3) intrinsics; T_wc: optional (4, 4) camera-to-world.
+
+    Returns:
+        (N, 3) float64 world metres (camera metres without ``T_wc``).
+    """
+    z = np.asarray(z, dtype=np.float64)
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    if T_wc is not None:
+        pts = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
+    return pts
+
+
 def backproject_depth(
     depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -57,12 +78,7 @@ def backproject_depth(
         pixels: (N, 2) int64 (v, u) row / column of each point.
     """
     v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    pts = np.stack([x, y, z], axis=1)
-    if T_wc is not None:
-        pts = pts @ T_wc[:3, :3].T + T_wc[:3, 3]
+    pts = pixels_to_world(u, v, depth[v, u], K, T_wc)
     return pts.astype(np.float32), np.stack([v, u], axis=1)
 
 
@@ -71,10 +87,31 @@ def backproject_frame(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     return backproject_depth(frame.depth, frame.K, frame.T_wc)
 
 
+def project_to_pixels(points: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor) -> torch.Tensor:
+    """World points -> (u, v) pixel coordinates and depth: the one projection of the project.
+
+    Args:
+        points: (P, 3) world metres.
+        K: (P, 3, 3) or (3, 3) intrinsics of each point's camera.
+        T_wc: (P, 4, 4) or (4, 4) camera-to-world of each point's camera.
+
+    Returns:
+        (P, 3): u (column), v (row), z (metres along the optical axis; <= 0 behind the
+        camera, where u and v are computed with z clamped to 1e-6).
+    """
+    R = T_wc[..., :3, :3]
+    t = T_wc[..., :3, 3]
+    cam = torch.einsum("...ji,...j->...i", R, points - t)  # R^T (p - t)
+    z = cam[..., 2].clamp(min=1e-6)
+    u = K[..., 0, 0] * cam[..., 0] / z + K[..., 0, 2]
+    v = K[..., 1, 1] * cam[..., 1] / z + K[..., 1, 2]
+    return torch.stack([u, v, cam[..., 2]], dim=-1)
+
+
 def project_points(
     points_w: np.ndarray, K: np.ndarray, T_wc: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Project world points into a camera.
+    """Project world points into a camera (NumPy front end of :func:`project_to_pixels`).
 
     Args:
         points_w: (N, 3) world metres.
@@ -85,13 +122,12 @@ def project_points(
         uv: (N, 2) float64 pixel coordinates (u = column, v = row).
         z: (N,) float64 depth along the optical axis (metres; <= 0 means behind the camera).
     """
-    T_cw = invert_rigid(np.asarray(T_wc, dtype=np.float64))
-    pc = np.asarray(points_w, dtype=np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = pc[:, 2]
-    safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
-    u = K[0, 0] * pc[:, 0] / safe + K[0, 2]
-    v = K[1, 1] * pc[:, 1] / safe + K[1, 2]
-    return np.stack([u, v], axis=1), z
+    uvz = project_to_pixels(
+        torch.from_numpy(np.asarray(points_w, dtype=np.float64)),
+        torch.from_numpy(np.asarray(K, dtype=np.float64)),
+        torch.from_numpy(np.asarray(T_wc, dtype=np.float64)),
+    ).numpy()
+    return uvz[:, :2], uvz[:, 2]
 
 
 def in_image(uv: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:

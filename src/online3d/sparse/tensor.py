@@ -17,8 +17,16 @@ from online3d.sparse.conv import SparseConvTensor
 ALIGN = 64
 """Origins are multiples of this many base voxels (must be a multiple of every stride used)."""
 
-_KEY_BITS = 20
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+KEY_COORD_BITS = 18
+"""Bits per coordinate in :func:`coords_to_keys`: coordinates in [-2^17, 2^17) = +-131072
+voxels (+-2.6 km at 2 cm, +-5.2 km at 4 cm; coarser strides have smaller coordinates)."""
+KEY_BATCH_BITS = 63 - 3 * KEY_COORD_BITS
+"""Bits for the batch index above three coordinates: 9, batch indices 0..511 (keys stay
+non-negative int64, so sorting keys sorts by batch, then coordinates)."""
+KEY_COORD_MIN = -(1 << (KEY_COORD_BITS - 1))
+KEY_COORD_MAX = (1 << (KEY_COORD_BITS - 1)) - 1
+KEY_BATCH_MAX = (1 << KEY_BATCH_BITS) - 1
+_KEY_OFFSET = 1 << (KEY_COORD_BITS - 1)
 
 
 def make_sparse(
@@ -78,15 +86,82 @@ def batch_index(t: SparseConvTensor) -> torch.Tensor:
 def coords_to_keys(coords: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
     """Pack (N, D<=3) integer coordinates (and an optional batch index) into int64 keys.
 
-    Coordinates must lie in [-2^19, 2^19): with 2 cm voxels that is +-10 km.
+    Layout (most significant first): batch (:data:`KEY_BATCH_BITS` = 9 bits), then each
+    coordinate in :data:`KEY_COORD_BITS` = 18 bits, offset by 2^17. Keys are non-negative,
+    unique per (batch, coords) and sort by batch, then by the coordinates in order; the
+    packing is invertible (:func:`keys_to_coords`).
+
+    Args:
+        coords: (N, D) integer voxel coordinates, D <= 3, each in
+            [``KEY_COORD_MIN``, ``KEY_COORD_MAX``] = [-131072, 131071] (+-2.6 km at 2 cm).
+        batch: optional (N,) batch index in [0, ``KEY_BATCH_MAX``] = [0, 511].
+
+    Returns:
+        (N,) int64 keys.
+
+    Raises:
+        ValueError: coordinates or batch indices outside those ranges (a silent overflow
+            would make different voxels share a key), or bad shapes.
     """
-    c = coords.to(torch.int64) + _KEY_OFFSET
-    key = torch.zeros(len(c), dtype=torch.int64, device=coords.device)
+    if coords.ndim != 2 or coords.shape[1] > 3:
+        raise ValueError(f"coords_to_keys: coords must be (N, D<=3), got {tuple(coords.shape)}")
+    if coords.is_floating_point():
+        raise ValueError("coords_to_keys: coords must be integers (floor the positions first)")
+    c = coords.to(torch.int64)
+    b = None
     if batch is not None:
-        key = batch.to(torch.int64)
+        if batch.shape != (len(c),):
+            raise ValueError(
+                f"coords_to_keys: batch must be ({len(c)},) like coords, got {tuple(batch.shape)}"
+            )
+        b = batch.to(device=c.device, dtype=torch.int64)
+    # one device-to-host transfer for all bounds (the check stays cheap on CUDA)
+    parts = [c.min(), c.max()] if c.numel() else []
+    if b is not None and len(b):
+        parts += [b.min(), b.max()]
+    bounds = torch.stack(parts).tolist() if parts else []
+    if c.numel():
+        lo, hi = bounds[0], bounds[1]
+        if lo < KEY_COORD_MIN or hi > KEY_COORD_MAX:
+            raise ValueError(
+                f"coords_to_keys: voxel coordinates span [{lo}, {hi}], outside the packable "
+                f"[{KEY_COORD_MIN}, {KEY_COORD_MAX}] ({KEY_COORD_BITS} bits); the points are "
+                "too far from the origin for this voxel size, or not finite (check the poses "
+                "and depth units)"
+            )
+    if b is not None and len(b):
+        lo, hi = bounds[-2], bounds[-1]
+        if lo < 0 or hi > KEY_BATCH_MAX:
+            raise ValueError(
+                f"coords_to_keys: batch indices span [{lo}, {hi}], outside the packable "
+                f"[0, {KEY_BATCH_MAX}] ({KEY_BATCH_BITS} bits); use fewer items per batch"
+            )
+    key = torch.zeros(len(c), dtype=torch.int64, device=coords.device) if b is None else b
+    c = c + _KEY_OFFSET
     for d in range(c.shape[1]):
-        key = key * (1 << _KEY_BITS) + c[:, d]
+        key = key * (1 << KEY_COORD_BITS) + c[:, d]
     return key
+
+
+def keys_to_coords(keys: torch.Tensor, dims: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`coords_to_keys`.
+
+    Args:
+        keys: (N,) int64 keys of ``dims``-dimensional coordinates.
+        dims: D of the packed coordinates (1..3).
+
+    Returns:
+        coords (N, D) int64 and batch (N,) int64 (zeros when no batch was packed).
+    """
+    if not 1 <= dims <= 3:
+        raise ValueError(f"keys_to_coords: dims must be 1, 2 or 3, got {dims}")
+    k = keys.to(torch.int64)
+    mask = (1 << KEY_COORD_BITS) - 1
+    cols = []
+    for _ in range(dims):
+        cols.append((k & mask) - _KEY_OFFSET)
+        k = k >> KEY_COORD_BITS
+    return torch.stack(cols[::-1], dim=1), k
 
 
 def lookup(table_keys: torch.Tensor, query_keys: torch.Tensor) -> torch.Tensor:

@@ -8,24 +8,34 @@ Layout of a run folder::
     log.jsonl           one JSON object per logged step
     metrics.json        evaluation results (written by `online3d eval`)
 
-Every file is written to a temporary name in the same folder, flushed and renamed, so a kill
-at any moment leaves either the old or the new file, never a broken one.
+Every file is written to a temporary name in the same folder, flushed and renamed
+(:mod:`online3d.fileio`), so a kill at any moment leaves either the old or the new file, never a
+broken one.
+
+``train_state.pt`` is loaded with ``torch.load(weights_only=True)``: it may hold only tensors,
+numbers, strings and plain containers (the optimiser and scheduler state dicts and the RNG
+states of :func:`capture_rng_state`). A file holding any other pickled object is refused
+before that object is built, so a planted or foreign state file cannot run code on
+``--resume``.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
+import pickle
+import random
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from safetensors.torch import load_file, save
+from safetensors.torch import load_file, save_file
 
-from online3d.config import ExperimentConfig, load_experiment, replace, save_experiment, to_dict
+from online3d.config import ExperimentConfig, load_experiment, replace, to_dict
+from online3d.fileio import atomic_open, atomic_save, atomic_write_text
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -36,28 +46,80 @@ class CheckpointError(ValueError):
     """A run folder or weights file that cannot be used."""
 
 
-def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -> None:
-    """Write a file via a temporary sibling + fsync + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], Any]) -> None:
+    """Write a file via a temporary sibling + fsync + rename; ``write`` gets the open binary
+    file. Kept for callers of the old API; see :mod:`online3d.fileio` for the helpers."""
+    with atomic_open(path, "wb") as f:
+        write(f)  # type: ignore[arg-type]
 
 
 def save_weights(
     model: torch.nn.Module, path: str | Path, metadata: dict[str, str] | None = None
 ) -> None:
+    """Write the model's state dict as safetensors (atomically; tensors copied to the CPU)."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    blob = save(tensors, metadata=metadata)
-    atomic_write(path, lambda f: f.write(blob))
+    atomic_save(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+
+
+def config_text(config: ExperimentConfig) -> str:
+    """The ``config.json`` text of ``config`` (indented JSON, trailing newline)."""
+    return json.dumps(to_dict(config), indent=2) + "\n"
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """The global RNG states (torch, CUDA if initialised, numpy, Python ``random``) as tensors,
+    numbers and strings only, so that ``torch.load(weights_only=True)`` reads them back.
+
+    Returns:
+        ``{"torch": ByteTensor, "cuda": [ByteTensor per device], "numpy": {"kind", "keys"
+        (624,) int64, "pos", "has_gauss", "cached_gaussian"}, "python": {"version", "state"
+        (625,) int64, "gauss_next"}}``.
+    """
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # type: ignore[misc]
+    version, internal, gauss_next = random.getstate()
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": list(cuda),
+        "numpy": {
+            "kind": str(kind),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64).copy()),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {
+            "version": int(version),
+            "state": torch.tensor(internal, dtype=torch.int64),
+            "gauss_next": None if gauss_next is None else float(gauss_next),
+        },
+    }
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Set the global RNGs from :func:`capture_rng_state`'s dict (missing parts are left).
+
+    CUDA states are restored only when the number of devices matches.
+    """
+    if "torch" in state:
+        torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
+    if "numpy" in state:
+        n = state["numpy"]
+        keys = np.asarray(n["keys"].tolist(), dtype=np.uint32)
+        np.random.set_state(
+            (n["kind"], keys, int(n["pos"]), int(n["has_gauss"]), float(n["cached_gaussian"]))
+        )
+    if "python" in state:
+        p = state["python"]
+        random.setstate((int(p["version"]), tuple(p["state"].tolist()), p["gauss_next"]))
+
+
+def save_train_state(path: str | Path, train_state: dict[str, Any]) -> None:
+    """``torch.save`` the resume state atomically (see :func:`load_train_state` for its rules)."""
+    atomic_save(path, lambda tmp: torch.save(train_state, tmp))
 
 
 def save_run(
@@ -66,18 +128,13 @@ def save_run(
     config: ExperimentConfig,
     train_state: dict[str, Any] | None = None,
 ) -> Path:
-    """Write config, weights and (optionally) the resume state of a run."""
+    """Write config, weights and (optionally) the resume state of a run (each atomically)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(
-        run_dir / CONFIG_NAME,
-        lambda f: f.write((json.dumps(to_dict(config), indent=2) + "\n").encode()),
-    )
+    atomic_write_text(run_dir / CONFIG_NAME, config_text(config))
     save_weights(model, run_dir / WEIGHTS_NAME, {"name": config.name, "task": config.task})
     if train_state is not None:
-        buf = io.BytesIO()
-        torch.save(train_state, buf)
-        atomic_write(run_dir / STATE_NAME, lambda f: f.write(buf.getvalue()))
+        save_train_state(run_dir / STATE_NAME, train_state)
     return run_dir
 
 
@@ -166,12 +223,50 @@ def load_weights(
 
 
 def load_train_state(run_dir: str | Path) -> dict[str, Any] | None:
+    """The resume state of a run folder, or ``None`` when it has none.
+
+    Loaded with ``torch.load(weights_only=True)``: tensors, numbers, strings and plain
+    containers only.
+
+    Raises:
+        CheckpointError: the file holds other pickled objects (refused without building
+            them), cannot be read, or is not a train-state dict.
+    """
     p = Path(run_dir) / STATE_NAME
     if not p.is_file():
         return None
-    return torch.load(p, map_location="cpu", weights_only=False)
+    fix = (
+        f"delete {p} to start this run's schedule again from its saved weights, or train "
+        "into a new folder"
+    )
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        text = str(e)
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if found is None:  # not a pickle of objects at all: a broken or foreign file
+            detail = re.search(r"WeightsUnpickler error:\s*([^\n]+)", text)
+            why = " ".join(detail.group(1).split()) if detail else type(e).__name__
+            raise CheckpointError(
+                f"{p}: cannot read the resume state (not a torch file written by online3d: "
+                f"{why[:200]}); {fix}"
+            ) from None
+        raise CheckpointError(
+            f"{p}: refused to load the resume state: it holds a pickled {found.group(1)!r}, "
+            "and only tensors, numbers, strings and plain containers are accepted (online3d "
+            f"writes nothing else, so the file is foreign or was tampered with); {fix}"
+        ) from None
+    except Exception as e:  # torch raises several types for broken zip / pickle files
+        raise CheckpointError(f"{p}: cannot read the resume state ({e}); {fix}") from e
+    if not isinstance(state, dict) or not {"phase", "step", "optimizer", "scheduler"} <= set(state):
+        got = sorted(map(str, state)) if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(
+            f"{p}: not a train state (expected a dict with phase, step, optimizer and "
+            f"scheduler, got {got}); {fix}"
+        )
+    return state
 
 
 def write_config(config: ExperimentConfig, run_dir: str | Path) -> None:
-    Path(run_dir).mkdir(parents=True, exist_ok=True)
-    save_experiment(config, Path(run_dir) / CONFIG_NAME)
+    """Write ``run_dir/config.json`` atomically."""
+    atomic_write_text(Path(run_dir) / CONFIG_NAME, config_text(config))

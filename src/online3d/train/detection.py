@@ -36,16 +36,16 @@ from online3d.data.dataset import (
 )
 from online3d.data.preprocess import FrameInput, collate
 from online3d.data.reconstruct import offline_training_scenes
-from online3d.models.perception.build_detector import build_detector
+from online3d.factory.models import build_detector
 from online3d.models.perception.detector import Detector
-from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
-from online3d.train.freeze import freeze_for_training
-from online3d.train.loop import param_groups, run_loop
-from online3d.train.semseg import (
+from online3d.train.augment import (
     random_world_transform,
     scene_crop,
     transform_frames,
 )
+from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
+from online3d.train.freeze import freeze_for_training
+from online3d.train.loop import param_groups, run_loop
 
 Targets = tuple[torch.Tensor, torch.Tensor]
 

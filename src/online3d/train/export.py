@@ -18,13 +18,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from safetensors.torch import load_file, save
+from safetensors.torch import load_file, save_file
 
+from online3d.fileio import atomic_save
 from online3d.train.checkpoint import (
     ADAPTER_PREFIX,
     TRAINING_ONLY_PREFIXES,
     WEIGHTS_NAME,
-    atomic_write,
     load_config,
     resolve_run,
     single_view_config,
@@ -35,7 +35,8 @@ from online3d.train.checkpoint import (
 def export_run(
     run: str | Path, dest: str | Path, half: bool = True, single_view: bool = False
 ) -> Path:
-    """Write ``dest/config.json`` and ``dest/model.safetensors`` from a run folder.
+    """Write ``dest/config.json`` and ``dest/model.safetensors`` from a run folder (each file
+    atomically: a kill leaves the old file or the new one).
 
     Args:
         half: store floating-point weights as float16.
@@ -58,9 +59,9 @@ def export_run(
     meta = {"exported_from": src.name, "dtype": "float16" if half else "as-is"}
     if single_view:
         meta["single_view"] = "true"
-    blob = save(out, metadata=meta)
-    dest.mkdir(parents=True, exist_ok=True)
-    atomic_write(dest / WEIGHTS_NAME, lambda f: f.write(blob))
+    # each file is written atomically (temporary sibling + rename); weights first, so a
+    # folder with a config always has its weights
+    atomic_save(dest / WEIGHTS_NAME, lambda tmp: save_file(out, str(tmp), metadata=meta))
     write_config(config, dest)
     return dest
 

@@ -2,7 +2,9 @@
 
 The task-specific part is a ``step_loss(step) -> (loss, logs)`` callable; everything random
 that it uses must derive from ``(seed, step)`` so that a resumed run draws the same data as an
-uninterrupted one. The loop owns the torch RNG state and saves it with the checkpoint.
+uninterrupted one. The loop owns the global RNG states (torch, numpy, Python ``random``) and
+saves them with the checkpoint as tensors and plain numbers, so that the resume state loads
+with ``torch.load(weights_only=True)`` (:func:`online3d.train.checkpoint.load_train_state`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,12 @@ import torch
 from tqdm import tqdm
 
 from online3d.config import ExperimentConfig, TrainConfig
-from online3d.train.checkpoint import load_train_state, save_run
+from online3d.train.checkpoint import (
+    capture_rng_state,
+    load_train_state,
+    restore_rng_state,
+    save_run,
+)
 
 StepLoss = Callable[[int], tuple[torch.Tensor, dict[str, float]]]
 
@@ -114,8 +121,13 @@ def run_loop(
         if prev.get("phase") == phase:
             opt.load_state_dict(prev["optimizer"])
             sched.load_state_dict(prev["scheduler"])
-            torch.set_rng_state(prev["torch_rng"])
+            if "rng" in prev:
+                restore_rng_state(prev["rng"])
+            else:  # written before the numpy / Python states were saved
+                torch.set_rng_state(prev["torch_rng"])
             step = int(prev["step"])
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     log_path = run_dir / "log.jsonl"
     bar = tqdm(
         total=total - first_step, initial=step - first_step, desc=f"{config.name}:{phase}",
@@ -136,7 +148,7 @@ def run_loop(
                 "step": step,
                 "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(),
-                "torch_rng": torch.get_rng_state(),
+                "rng": capture_rng_state(),
                 "phases_done": pd,
             },
         )

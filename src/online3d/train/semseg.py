@@ -10,7 +10,6 @@ gradients flowing through the memory.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -23,85 +22,15 @@ from online3d.data.classes import SCANNET20
 from online3d.data.dataset import ClipIndex, SceneFrames, list_scenes
 from online3d.data.preprocess import Batch, FrameInput, collate
 from online3d.data.reconstruct import offline_training_scenes
-from online3d.data.scene import SceneGroundTruth
-from online3d.models.perception.build import build_segmenter
+from online3d.factory.models import build_segmenter
+from online3d.fileio import atomic_write_json
+from online3d.geometry.camera import project_to_pixels
 from online3d.models.perception.segmenter import SemanticSegmenter
-from online3d.models.point.fusion import project_to_pixels, sample_image_features
+from online3d.models.point.fusion import sample_image_features
+from online3d.train.augment import augment, scene_crop
 from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
-
-
-def random_world_transform(rng: np.random.Generator, right_angles: bool = False) -> torch.Tensor:
-    """(4, 4) random rotation about world z (any angle, or a multiple of 90 degrees, which
-    keeps axis-aligned boxes axis-aligned) followed by an x / y shift of up to 2 m."""
-    if right_angles:
-        angle = float(rng.integers(4)) * math.pi / 2
-    else:
-        angle = rng.uniform(0, 2 * math.pi)
-    shift = rng.uniform(-2.0, 2.0, size=2)
-    c, s = math.cos(angle), math.sin(angle)
-    T = torch.eye(4)
-    T[:2, :2] = torch.tensor([[c, -s], [s, c]])
-    T[:2, 3] = torch.tensor(shift, dtype=torch.float32)
-    return T
-
-
-def transform_frames(frames: list[FrameInput], T: torch.Tensor) -> list[FrameInput]:
-    """Move points and camera poses of frames by the world transform ``T`` (4, 4).
-
-    Projections and the memory stay consistent because points and cameras move together.
-    """
-    out = []
-    for f in frames:
-        pts = f.points @ T[:3, :3].t() + T[:3, 3]
-        out.append(
-            FrameInput(
-                pts,
-                f.colors,
-                f.pixels,
-                f.image,
-                f.K,
-                T @ f.T_wc,
-                f.labels,
-                f.instances,
-                f.index,
-                f.source,
-            )  # fmt: skip
-        )
-    return out
-
-
-def augment(frames: list[FrameInput], rng: np.random.Generator) -> list[FrameInput]:
-    """Rotate a clip (or frame) about the world z axis and shift it in x / y."""
-    return transform_frames(frames, random_world_transform(rng))
-
-
-def scene_crop(
-    scene: SceneGroundTruth, crop: float, num_points: int, rng: np.random.Generator
-) -> FrameInput:
-    """A training sample for the offline model: points of a random square crop of a scene.
-
-    The crop (``crop`` metres a side, full height) is centred on a random scene point; up to
-    ``num_points`` points are drawn from it. Returned as a FrameInput without an image.
-    """
-    pts = scene.points
-    centre = pts[rng.integers(len(pts)), :2]
-    inside = np.flatnonzero((np.abs(pts[:, :2] - centre) <= crop / 2).all(1))
-    if len(inside) > num_points:
-        inside = np.sort(rng.choice(inside, num_points, replace=False))
-    return FrameInput(
-        points=torch.from_numpy(pts[inside].astype(np.float32)),
-        colors=torch.from_numpy(scene.colors[inside].astype(np.float32) / 255.0),
-        pixels=torch.zeros((len(inside), 2)),
-        image=torch.zeros((1, 1, 3), dtype=torch.uint8),
-        K=torch.eye(3),
-        T_wc=torch.eye(4),
-        labels=torch.from_numpy(scene.semantic[inside].astype(np.int64)),
-        instances=torch.from_numpy(scene.instance[inside].astype(np.int64)),
-        index=0,
-        source=scene.name,
-    )
 
 
 def class_weights(frames: SceneFrames, num_classes: int, max_frames: int = 300) -> torch.Tensor:
@@ -180,8 +109,8 @@ def train_semseg(
         weights = torch.tensor(json.loads(weights_path.read_text())["weights"])
     else:
         weights = class_weights(frames, config.model.num_classes)
-        weights_path.write_text(
-            json.dumps({"classes": list(SCANNET20), "weights": weights.tolist()})
+        atomic_write_json(
+            weights_path, {"classes": list(SCANNET20), "weights": weights.tolist()}, indent=None
         )
     if not tc.class_weights:
         weights = torch.ones_like(weights)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from online3d.fileio import atomic_save
 from online3d.viz.render import _out_path
 
 
@@ -30,7 +31,12 @@ def _check_series(values: object, n: int | None, what: str, positive: bool = Fal
 
 
 def _save_figure(fig: object, path: str | Path) -> Path:
-    fig.savefig(out := _out_path(path), dpi=120)  # type: ignore[attr-defined]
+    """Save atomically (temporary sibling + rename): a kill never leaves a broken picture.
+
+    The format follows the suffix of ``path`` (PNG without one), as ``savefig`` would."""
+    out = _out_path(path)
+    fmt = out.suffix[1:].lower() or "png"
+    atomic_save(out, lambda tmp: fig.savefig(tmp, dpi=120, format=fmt))  # type: ignore[attr-defined]
     return out
 
 

@@ -1,7 +1,9 @@
 """Rerun recordings (``.rrd`` files) of posed RGB-D streams and online predictions.
 
-:class:`StreamRecorder` writes straight to a file: it never spawns a viewer nor opens a
-network connection. Open the result later with ``rerun recording.rrd``.
+:class:`StreamRecorder` writes to a file: it never spawns a viewer nor opens a network
+connection. It records into a hidden temporary file beside the destination and renames it
+into place when closed, so the ``.rrd`` path only ever holds a finished recording (a kill
+leaves the previous file, if any). Open the result later with ``rerun recording.rrd``.
 
 Entity layout (world z-up metres; annotation context on ``world`` names the SCANNET20
 classes, class id = SCANNET20 index, :data:`IGNORE_CLASS_ID` = ignore):
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from online3d.data.classes import IGNORE_COLOR, SCANNET18, SCANNET20, SCANNET20_COLORS
+from online3d.fileio import commit_temp, temp_sibling
 
 IGNORE_CLASS_ID = 255
 """Class id logged for ignore labels (-1 or anything outside 0..19)."""
@@ -78,14 +81,16 @@ class StreamRecorder:
     """Write a stream (frames, fused scene, boxes, metrics) to a rerun ``.rrd`` file.
 
     Args:
-        path: output ``.rrd`` file (parent folders are created; an existing file is replaced).
+        path: output ``.rrd`` file (parent folders are created; an existing file is replaced
+            when the recorder is closed: until then the stream goes to a temporary sibling).
         application_id: rerun application id.
         max_points: scene clouds above this size are subsampled deterministically.
 
     Raises:
         ImportError: rerun cannot be imported.
 
-    Use as a context manager or call :meth:`close` to finish the file.
+    Use as a context manager or call :meth:`close` to finish the file (also after an error
+    in the ``with`` block: what was logged until then is a valid recording).
     """
 
     def __init__(
@@ -98,7 +103,12 @@ class StreamRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_points = int(max_points)
         self._rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
-        self._rec.save(str(self.path))
+        self._tmp = temp_sibling(self.path)
+        try:
+            self._rec.save(str(self._tmp))
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
         self._rec.set_log_time_enabled(False)  # only the step timeline
         self._closed = False
         self._trajectory: list[np.ndarray] = []
@@ -256,8 +266,13 @@ class StreamRecorder:
         if self._closed:
             return
         self._closed = True
-        self._rec.flush()
-        self._rec.disconnect()
+        try:
+            self._rec.flush()
+            self._rec.disconnect()
+            commit_temp(self._tmp, self.path)
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
 
     def __enter__(self) -> StreamRecorder:
         return self

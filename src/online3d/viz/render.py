@@ -18,6 +18,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from online3d.data.classes import IGNORE_COLOR, SCANNET18, SCANNET20, SCANNET20_COLORS
 from online3d.data.classes import colorize_labels as colorize_labels
+from online3d.fileio import atomic_save
 
 View = Literal["top", "oblique"]
 BACKGROUND = (250, 250, 250)
@@ -470,7 +471,8 @@ def render_scene_views(
         the PNG path.
     """
     img, _ = compose_scene_views(panels, title, size_px, view, legend, **options)  # type: ignore[arg-type]
-    Image.fromarray(img).save(out := _out_path(path))
+    out = _out_path(path)
+    atomic_save(out, lambda tmp: Image.fromarray(img).save(tmp, format="PNG"))
     return out
 
 
@@ -529,5 +531,6 @@ def render_frame_strip(
             draw.text((x, PANEL_GAP + cap - 3), titles[i], "black", _font(12), "ld")
         canvas.paste(t, (x, PANEL_GAP + cap))
         x += t.width + PANEL_GAP
-    canvas.save(out := _out_path(path))
+    out = _out_path(path)
+    atomic_save(out, lambda tmp: canvas.save(tmp, format="PNG"))
     return out

@@ -1,9 +1,18 @@
 """Lazy readers of posed RGB-D sequences (ScanNet export / .sens, 7-Scenes, TUM RGB-D) and of
 ScanNet scene ground truth. Every reader yields validated :class:`online3d.data.frame.Frame`
-objects one at a time; see :func:`open_sequence` to pick the reader from the path."""
+objects one at a time; see :func:`open_sequence` to pick the reader from the path, and
+:class:`GravityAligned` for streams whose world frame is not z-up."""
 
+from online3d.data.readers.aligned import GravityAligned
 from online3d.data.readers.common import Reader, ReaderError
-from online3d.data.readers.detect import KNOWN_FORMATS, detect_format, open_sequence
+from online3d.data.readers.detect import (
+    GRAVITY_AUTO,
+    GRAVITY_MODES,
+    KNOWN_FORMATS,
+    detect_format,
+    gravity_enabled,
+    open_sequence,
+)
 from online3d.data.readers.scannet import ScanNetExportReader
 from online3d.data.readers.scannet_scene import ScanNetScene, load_scannet_scene
 from online3d.data.readers.sens import SensReader, write_sens
@@ -11,7 +20,10 @@ from online3d.data.readers.sevenscenes import SevenScenesReader
 from online3d.data.readers.tum import TumReader
 
 __all__ = [
+    "GRAVITY_AUTO",
+    "GRAVITY_MODES",
     "KNOWN_FORMATS",
+    "GravityAligned",
     "Reader",
     "ReaderError",
     "ScanNetExportReader",
@@ -20,6 +32,7 @@ __all__ = [
     "SevenScenesReader",
     "TumReader",
     "detect_format",
+    "gravity_enabled",
     "load_scannet_scene",
     "open_sequence",
     "write_sens",

@@ -44,14 +44,26 @@ class Reader(ABC):
     def _load(self, i: int) -> Frame:
         """Decode the i-th yielded frame (0 <= i < len(self))."""
 
-    def frame(self, i: int) -> Frame:
-        """Random access to the i-th frame that iteration yields (negative i counts back)."""
+    def _index(self, i: int) -> int:
+        """``i`` (negative counts back) as 0..len-1; IndexError naming the reader if outside."""
         n = len(self)
         if not -n <= i < n:
             raise IndexError(
                 f"{type(self).__name__}({self.name}): frame {i} out of range 0..{n - 1}"
             )
-        return self._load(i % n)
+        return i % n
+
+    def frame(self, i: int) -> Frame:
+        """Random access to the i-th frame that iteration yields (negative i counts back)."""
+        return self._load(self._index(i))
+
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) camera-to-world pose of the i-th frame, as read (not re-orthonormalised).
+
+        This default decodes the frame; readers that list their poses up front override it
+        to answer without touching the images.
+        """
+        return self.frame(i).T_wc
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

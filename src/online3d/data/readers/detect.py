@@ -1,22 +1,42 @@
-"""Open an RGB-D sequence of any supported format: :func:`open_sequence`."""
+"""Open an RGB-D sequence of any supported format: :func:`open_sequence`.
+
+Gravity: the models assume a z-up world (DESIGN.md section 6). ScanNet (export and .sens) and
+SynthRooms poses are z-up already; 7-Scenes and TUM RGB-D poses are in an arbitrary frame
+(often the first camera's, y down). ``open_sequence(path, gravity="auto")`` therefore wraps
+7-Scenes and TUM readers in :class:`GravityAligned` (``T_wc`` -> ``T_align @ T_wc``) and
+leaves the others as they are (with a warning when their cameras' up axes are far from +z,
+as in a SLAM output written in the ScanNet layout); ``"on"`` / ``"off"`` force it either way.
+"""
 
 from __future__ import annotations
 
 import inspect
+import warnings
 from pathlib import Path
 
+import numpy as np
+
+from online3d.data.readers.aligned import GravityAligned
 from online3d.data.readers.common import Reader, ReaderError
 from online3d.data.readers.scannet import ScanNetExportReader
 from online3d.data.readers.sens import SensReader
 from online3d.data.readers.sevenscenes import SevenScenesReader
 from online3d.data.readers.tum import TumReader
+from online3d.geometry.gravity import DEFAULT_FRAMES, angle_deg, camera_up_prior
 
 KNOWN_FORMATS = (
     "ScanNet export folder (color/, depth/, pose/, intrinsic/intrinsic_depth.txt)",
     "ScanNet .sens file (or a folder holding exactly one <scene>.sens)",
-    "7-Scenes sequence folder (frame-XXXXXX.color.png / .depth.png / .pose.txt)",
+    "7-Scenes sequence folder (frame-XXXXXX.depth.png / .pose.txt / .color.png or .color.jpg)",
     "TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt)",
 )
+
+
+GRAVITY_MODES = ("auto", "on", "off")
+"""Values of ``open_sequence(..., gravity=...)`` and ``online3d run --gravity``."""
+
+GRAVITY_AUTO = {"scannet": False, "sens": False, "7scenes": True, "tum": True}
+"""Whether ``gravity="auto"`` aligns a format: on where its world frame is not z-up."""
 
 
 def detect_format(path: str | Path) -> str:
@@ -37,11 +57,61 @@ def detect_format(path: str | Path) -> str:
     raise ReaderError(f"{p} {what}; known formats: " + "; ".join(KNOWN_FORMATS))
 
 
-def open_sequence(path: str | Path, **kw: object) -> Reader:
-    """A lazy reader for the sequence at ``path``; ``kw`` go to the reader's constructor
-    (e.g. ``keyframe_interval=20``, ``label_map=...``, ``K=...``)."""
+NOT_Z_UP_WARN_DEG = 45.0
+"""``gravity="auto"`` warns when it leaves a stream whose cameras' mean up axis (``-y``) is
+further than this from +z unaligned."""
+
+
+def _warn_if_not_z_up(reader: Reader, fmt: str, frames: int) -> None:
+    """Warn when a stream that auto leaves unaligned does not look z-up (ScanNet-layout SLAM
+    output, say). Skipped for .sens, whose reader would decode frames to get their poses."""
+    n = min(int(frames), len(reader))
+    if fmt == "sens" or n == 0:
+        return
+    off = angle_deg(camera_up_prior([reader.pose(i) for i in range(n)]), np.array([0, 0, 1.0]))
+    if off > NOT_Z_UP_WARN_DEG:
+        warnings.warn(
+            f"{reader.name}: the {fmt} world of this sequence does not look z-up (the cameras' "
+            f"up axes point {off:.0f} deg away from +z on average), but gravity='auto' leaves "
+            "this format unaligned; pass gravity='on' (online3d run --gravity on) to align it",
+            stacklevel=3,
+        )
+
+
+def gravity_enabled(fmt: str, gravity: str = "auto") -> bool:
+    """Whether ``open_sequence`` aligns a sequence of format ``fmt`` (see :data:`GRAVITY_AUTO`)
+    for ``gravity`` in :data:`GRAVITY_MODES`."""
+    if gravity not in GRAVITY_MODES:
+        raise ValueError(
+            f"gravity must be one of {', '.join(GRAVITY_MODES)}, got {gravity!r} "
+            "(auto: align 7-Scenes and TUM only; on: always; off: never)"
+        )
+    if gravity == "auto":
+        return GRAVITY_AUTO[fmt]
+    return gravity == "on"
+
+
+def open_sequence(
+    path: str | Path,
+    gravity: str = "auto",
+    gravity_frames: int = DEFAULT_FRAMES,
+    **kw: object,
+) -> Reader:
+    """A lazy reader for the sequence at ``path``.
+
+    Args:
+        path: a sequence folder or ``.sens`` file (see :data:`KNOWN_FORMATS`).
+        gravity: ``"auto"`` (default: align the formats whose world is not z-up, 7-Scenes and
+            TUM; warn if a ScanNet-layout stream's cameras suggest it is not z-up either),
+            ``"on"`` or ``"off"``. Aligned readers are :class:`GravityAligned` (with
+            ``.T_align`` and ``.estimate``; the format's reader is ``.source``).
+        gravity_frames: leading frames the gravity estimate looks at.
+        **kw: passed to the reader's constructor (e.g. ``keyframe_interval=20``,
+            ``label_map=...``, ``K=...``).
+    """
     p = Path(path)
     fmt = detect_format(p)
+    align = gravity_enabled(fmt, gravity)
     if fmt == "sens" and p.is_dir():
         p = next(p.glob("*.sens"))
     cls = {
@@ -58,4 +128,9 @@ def open_sequence(path: str | Path, **kw: object) -> Reader:
         raise TypeError(
             f"open_sequence({p}): {cls.__name__} takes {accepted}; got {sorted(kw)} ({e})"
         ) from e
-    return cls(p, **kw)  # type: ignore[arg-type]
+    reader = cls(p, **kw)  # type: ignore[arg-type]
+    if align:
+        return GravityAligned(reader, gravity_frames)
+    if gravity == "auto":
+        _warn_if_not_z_up(reader, fmt, gravity_frames)
+    return reader

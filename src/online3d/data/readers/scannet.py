@@ -181,6 +181,10 @@ class ScanNetExportReader(Reader):
     def __len__(self) -> int:
         return len(self._items)
 
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) camera-to-world pose of the i-th frame, from the pose file read at start."""
+        return self._items[self._index(i)].T_wc.copy()
+
     def _load(self, i: int) -> Frame:
         it = self._items[i]
         depth_mm = decode_uint16(it.depth, str(it.depth))

@@ -20,6 +20,7 @@ frame headers (seeking past the image data) and opens the file again for every f
 from __future__ import annotations
 
 import io
+import os
 import struct
 import zlib
 from collections.abc import Iterable
@@ -39,6 +40,7 @@ from online3d.data.readers.common import (
     select_ids,
     warn_skipped,
 )
+from online3d.fileio import atomic_open
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -54,6 +56,46 @@ def _read_exact(f, n: int, path: Path, what: str) -> bytes:
             f"{path}: truncated .sens file: {what} needs {n} bytes, only {len(data)} left"
         )
     return data
+
+
+def _check_sizes(
+    path: Path, i: int, n: int, data_at: int, c_bytes: int, d_bytes: int, size: int
+) -> None:
+    """Refuse frame ``i``'s colour / depth byte counts when they run past the file's end."""
+    left = size - data_at
+    if c_bytes > left or d_bytes > left - c_bytes:
+        raise ReaderError(
+            f"{path}: truncated .sens file: frame {i} of {n} declares {c_bytes} colour + "
+            f"{d_bytes} depth bytes from byte {data_at}, but only {max(left, 0)} of the "
+            f"file's {size} bytes are left (the file is cut short or its size fields are "
+            "corrupt)"
+        )
+
+
+def _inflate_depth(data: bytes, expected: int, what: str, shape: str) -> bytes:
+    """zlib-decompress a depth image, producing at most ``expected + 1`` bytes.
+
+    Raises:
+        ReaderError: corrupt or truncated stream, or one that inflates to more or fewer than
+            ``expected`` bytes (a stream that inflates without bound is stopped there).
+    """
+    d = zlib.decompressobj()
+    try:
+        out = d.decompress(data, expected + 1)
+    except zlib.error as e:
+        raise ReaderError(f"{what}: corrupt zlib depth data ({e})") from e
+    if len(out) > expected:
+        raise ReaderError(
+            f"{what}: zlib depth data ({len(data)} bytes) inflates to more than the "
+            f"{shape} = {expected} bytes the header declares; the file is corrupt "
+            "(decompression stopped there)"
+        )
+    if not d.eof:
+        raise ReaderError(
+            f"{what}: zlib depth data ({len(data)} bytes) is truncated: it inflates to "
+            f"{len(out)} bytes and does not end; the header declares {shape} = {expected}"
+        )
+    return out
 
 
 class SensReader(Reader):
@@ -114,12 +156,8 @@ class SensReader(Reader):
                 vals = _FRAME_HEADER.unpack(f.read(_FRAME_HEADER.size))
                 c_bytes, d_bytes = vals[18], vals[19]
                 data_at = pos + _FRAME_HEADER.size
+                _check_sizes(self.path, i, n, data_at, c_bytes, d_bytes, size)
                 pos = data_at + c_bytes + d_bytes
-                if pos > size:
-                    raise ReaderError(
-                        f"{self.path}: truncated .sens file: frame {i} of {n} needs bytes up "
-                        f"to {pos}, file has {size} bytes"
-                    )
                 if i % k:
                     continue
                 T = np.asarray(vals[:16], dtype=np.float64).reshape(4, 4)
@@ -180,20 +218,22 @@ class SensReader(Reader):
         what = f"{self.path} frame {fid}"
         try:
             with self.path.open("rb") as f:
+                # the file may have changed since the offset table was built: check again
+                # before reading, so a size field never turns into a huge allocation
+                size = os.fstat(f.fileno()).st_size
+                _check_sizes(self.path, fid, self.num_frames_in_file, at, c_bytes, d_bytes, size)
                 f.seek(at)
                 c_data = _read_exact(f, c_bytes, self.path, f"frame {fid} colour")
                 d_data = _read_exact(f, d_bytes, self.path, f"frame {fid} depth")
         except FileNotFoundError as e:
             raise ReaderError(f"{self.path}: file disappeared while reading frame {fid}") from e
         dw, dh = self.depth_size
+        expected = dw * dh * 2
         if self.depth_compression == "zlib_ushort":
-            try:
-                d_data = zlib.decompress(d_data)
-            except zlib.error as e:
-                raise ReaderError(f"{what}: corrupt zlib depth data ({e})") from e
-        if len(d_data) != dw * dh * 2:
+            d_data = _inflate_depth(d_data, expected, what, f"{dw}x{dh}x2")
+        if len(d_data) != expected:
             raise ReaderError(
-                f"{what}: depth has {len(d_data)} bytes, expected {dw}x{dh}x2 = {dw * dh * 2}"
+                f"{what}: depth has {len(d_data)} bytes, expected {dw}x{dh}x2 = {expected}"
             )
         depth = np.frombuffer(d_data, dtype="<u2").reshape(dh, dw).astype(np.float32)
         depth /= np.float32(self.depth_shift)
@@ -261,7 +301,7 @@ def write_sens(
     path = Path(path)
     count = 0
     first: Frame | None = None
-    with path.open("wb") as f:
+    with atomic_open(path, "wb") as f:  # a failed or killed write leaves no partial file
         for fr in frames:
             if first is None:
                 first = fr

@@ -9,6 +9,10 @@ at its timestamp, interpolated (translation linearly, rotation by slerp) between
 bracketing ground-truth samples. A frame is dropped (one warning per reader) when no rgb
 image or no ground-truth sample lies within ``max_dt`` seconds; when the bracketing samples
 are more than ``2 * max_dt`` apart (a mocap gap) the nearest sample is used as it is.
+
+The ground-truth (motion-capture) world frame is not gravity-aligned in general;
+``open_sequence`` wraps this reader in :class:`online3d.data.readers.GravityAligned` by
+default.
 """
 
 from __future__ import annotations
@@ -201,6 +205,11 @@ class TumReader(Reader):
 
     def __len__(self) -> int:
         return len(self._items)
+
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) camera-to-world pose of the i-th frame (interpolated when the reader was
+        built)."""
+        return self._items[self._index(i)][4].copy()
 
     def _load(self, i: int) -> Frame:
         idx, t, depth_path, rgb_path, T = self._items[i]

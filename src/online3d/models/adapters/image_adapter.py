@@ -15,8 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
-from online3d.models.point.fusion import project_to_pixels
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 

@@ -23,6 +23,10 @@ from typing import Any
 import torch
 
 from online3d.sparse import coords_to_keys
+from online3d.sparse.tensor import KEY_COORD_BITS
+
+# saved states record how their voxel keys were packed; another packing is refused
+KEY_LAYOUT = f"xyz{KEY_COORD_BITS}"
 
 CHUNK_ROWS = 1024
 
@@ -300,10 +304,16 @@ class SemanticFusion:
         s = self._snap
         return {
             "keys": s.keys.clone(), "scores": s.scores.clone(),
-            "sums": s.sums.clone(), "counts": s.counts.clone(),
+            "sums": s.sums.clone(), "counts": s.counts.clone(), "key_layout": KEY_LAYOUT,
         }  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        layout = state.get("key_layout", "xyz20")  # states before the layout was recorded
+        if layout != KEY_LAYOUT:
+            raise ValueError(
+                f"semantic fusion state: voxel keys packed as {layout!r}, this version packs "
+                f"{KEY_LAYOUT!r}; the saved stream cannot be resumed, start it again"
+            )
         keys = torch.as_tensor(state["keys"]).to(torch.int64)
         n = len(keys)
         if state["scores"].shape != (n, self.num_classes):

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from online3d.data.preprocess import Batch
+from online3d.geometry.camera import project_to_pixels
 from online3d.geometry.voxel import voxelize_points
 from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.heads.fcaf3d import (
@@ -27,7 +28,7 @@ from online3d.models.heads.fcaf3d import (
 from online3d.models.heads.fcaf3d_targets import fcaf3d_loss
 from online3d.models.image.fpn import FPN
 from online3d.models.image.resnet import normalize_image
-from online3d.models.point.fusion import ImageFusion, project_to_pixels
+from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.sparse_resnet import (
     SparseResNet,
 )

@@ -16,11 +16,12 @@ import torch
 from torch import nn
 
 from online3d.data.preprocess import Batch
+from online3d.geometry.camera import project_to_pixels
 from online3d.geometry.voxel import voxelize_points
 from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.image.resnet import normalize_image
 from online3d.models.image.unet import ResNetUNet
-from online3d.models.point.fusion import ImageFusion, project_to_pixels
+from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.minkunet import MinkUNet
 from online3d.sparse import make_sparse
 

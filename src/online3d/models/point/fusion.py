@@ -15,26 +15,6 @@ from torch import nn
 from online3d.sparse import SparseConvTensor
 
 
-def project_to_pixels(points: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor) -> torch.Tensor:
-    """World points -> (u, v) pixel coordinates and depth.
-
-    Args:
-        points: (P, 3) world metres.
-        K: (P, 3, 3) or (3, 3) intrinsics of each point's camera.
-        T_wc: (P, 4, 4) or (4, 4) camera-to-world of each point's camera.
-
-    Returns:
-        (P, 3): u (column), v (row), z (metres along the optical axis).
-    """
-    R = T_wc[..., :3, :3]
-    t = T_wc[..., :3, 3]
-    cam = torch.einsum("...ji,...j->...i", R, points - t)  # R^T (p - t)
-    z = cam[..., 2].clamp(min=1e-6)
-    u = K[..., 0, 0] * cam[..., 0] / z + K[..., 0, 2]
-    v = K[..., 1, 1] * cam[..., 1] / z + K[..., 1, 2]
-    return torch.stack([u, v, cam[..., 2]], dim=-1)
-
-
 def sample_image_features(
     feature_map: torch.Tensor, uv: torch.Tensor, batch: torch.Tensor, stride: int
 ) -> torch.Tensor:

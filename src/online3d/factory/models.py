@@ -1,16 +1,25 @@
-"""Builders: one function per model config (explicit construction, no registries)."""
+"""Builders: one function per model config (explicit construction, no registries).
+
+The factory sits above both :mod:`online3d.config` and :mod:`online3d.models`: configs import
+the models' own small config dataclasses, models import no experiment config, and only these
+builders (and the run loaders beside them) know both.
+"""
 
 from __future__ import annotations
 
-from online3d.config import AdapterConfig, ImageNetConfig, SegmenterConfig
+from online3d.config import AdapterConfig, DetectorConfig, ImageNetConfig, SegmenterConfig
 from online3d.models.adapters.image_adapter import ImageMemoryAdapter, MemoryTo2DAdapter
 from online3d.models.adapters.online import OnlineAdapters
 from online3d.models.adapters.point_adapter import PointMemoryAdapter
+from online3d.models.heads.fcaf3d import FCAF3DHead
+from online3d.models.image.fpn import build_resnet_fpn
 from online3d.models.image.heads import Aux2DSegHead
 from online3d.models.image.unet import ResNetUNet, build_resnet_unet
+from online3d.models.perception.detector import Detector
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.minkunet import MinkUNet
+from online3d.models.point.sparse_resnet import SparseResNet
 
 
 def build_image_unet(cfg: ImageNetConfig) -> ResNetUNet:
@@ -68,3 +77,23 @@ def build_segmenter(cfg: SegmenterConfig, aux_head: bool = False) -> SemanticSeg
     return SemanticSegmenter(
         image_net, point_net, fusion, cfg.num_classes, cfg.voxel_size, adapters, head
     )
+
+
+def build_detector(cfg: DetectorConfig) -> Detector:
+    """FCAF3D-SV, or FCAF3D-SV + adapters when ``cfg.adapters`` is set."""
+    if cfg.backbone.in_channels != 3:
+        raise ValueError(
+            f"DetectorConfig.backbone.in_channels must be 3 (voxel colours), got "
+            f"{cfg.backbone.in_channels}"
+        )
+    backbone = SparseResNet(cfg.backbone)
+    image_net = fusion = None
+    if cfg.image is not None:
+        image_net = build_resnet_fpn(cfg.image.depth, cfg.image.width, cfg.image.out_channels)
+        fusion = ImageFusion(image_net.out_channels, backbone.stem_channels)
+    head = FCAF3DHead(backbone.out_channels, cfg.num_classes, cfg.head, backbone.strides)
+    adapters = None
+    if cfg.adapters is not None:
+        img_ch = None if image_net is None else list(image_net.encoder_channels)
+        adapters = build_adapters(cfg.adapters, backbone.out_channels, img_ch)
+    return Detector(image_net, backbone, fusion, head, cfg.voxel_size, adapters)

@@ -1,0 +1,202 @@
+"""Render README.md's result tables from the saved benchmark JSON (the only source of figures).
+
+Every table in README.md between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` is
+produced here from ``benchmarks/results/*.json``; ``tests/test_readme_results.py`` fails
+when README and JSON disagree. After re-running a benchmark:
+
+    .venv/bin/python benchmarks/render_readme.py          # rewrite the tables in README.md
+    .venv/bin/python benchmarks/render_readme.py --check  # exit 1 if README is out of date
+
+Rows from ``benchmarks/results/legacy/`` (measured before per-row provenance was recorded;
+their configs are kept, their weights are not) are marked with a dagger.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+LEGACY_MARK = " †"
+BLOCK = re.compile(
+    r"(<!-- results:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S
+)
+
+
+def _load(name: str) -> dict[str, Any]:
+    return json.loads((RESULTS / name).read_text())
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _rows(new: str, legacy: str | None) -> list[tuple[str, dict[str, Any], dict[str, Any], bool]]:
+    """(name, method entry, results by column, is_legacy) of a benchmark's new + legacy rows."""
+    out = []
+    for path, is_legacy in ((new, False), (legacy, True)):
+        if path is None or not (RESULTS / path).is_file():
+            continue
+        d = _load(path)
+        for m in d["methods"]:
+            out.append((m["name"], m, d["results"][m["name"]], is_legacy))
+    return out
+
+
+def _online_table(new: str, legacy: str, a: str, b: str) -> str:
+    rows = _rows(new, legacy)
+    cols = list(rows[0][2].keys()) if rows else []
+    width = max(len(n) + len(LEGACY_MARK) for n, *_ in rows) + 2
+    head = "method".ljust(width) + "".join(f"{c:>14}" for c in cols)
+    lines = ["```", head, "-" * len(head)]
+    for name, _m, res, leg in rows:
+        label = name + (LEGACY_MARK if leg else "")
+        cells = "".join(f"{_pct(res[c][a]) + ' / ' + _pct(res[c][b]):>14}" for c in cols)
+        lines.append(label.ljust(width) + cells)
+    lines.append(f"({a} / {b}, %; † measured in an earlier session: config kept, weights not)")
+    lines.append("```")
+    return "\n".join(lines)
+
+
+def online_semseg() -> str:
+    return _online_table("online_semseg.json", "legacy/online_semseg_stop8.json", "mIoU", "mAcc")
+
+
+def online_detection() -> str:
+    return _online_table(
+        "online_detection.json", "legacy/online_detection_stop8.json", "mAP@0.25", "mAP@0.5"
+    )
+
+
+def _sv(path: str) -> tuple[str, dict[str, Any]]:
+    d = _load(path)
+    m = next(m for m in d["methods"] if m["kind"] == "sv")
+    return m["name"], d["results"][m["name"]]["1 seq"]
+
+
+def sv_semseg() -> str:
+    name, r = _sv("online_semseg.json")
+    lines = [f"{name}, whole streams (`online_semseg.json`, column `1 seq`):", "",
+             "| class | IoU | Acc |", "|---|---:|---:|"]  # fmt: skip
+    for c, iou in r["IoU"].items():
+        lines.append(f"| {c} | {_pct(iou)} | {_pct(r['Acc'].get(c))} |")
+    lines.append(f"| **mean** | **{_pct(r['mIoU'])}** | **{_pct(r['mAcc'])}** |")
+    return "\n".join(lines)
+
+
+def sv_detection() -> str:
+    d = _load("online_detection.json")
+    name, r = _sv("online_detection.json")
+    classes = d["classes"]
+    lines = [f"{name}, whole streams (`online_detection.json`, column `1 seq`):", "",
+             "| | " + " | ".join(classes) + " | **mAP** |",
+             "|---|" + "---:|" * (len(classes) + 1)]  # fmt: skip
+    for t in ("0.25", "0.5"):
+        ap = " | ".join(_pct(x) for x in r[f"AP@{t}"])
+        lines.append(f"| AP@{t} | {ap} | **{_pct(r[f'mAP@{t}'])}** |")
+    return "\n".join(lines)
+
+
+def memory() -> str:
+    d = _load("bench_memory.json")
+    lines = ["| frames | step (median) | p90 | / frame " + str(d["latency"][0]["frame"]) +
+             " | memory voxels per level | fused scene voxels | RSS |",
+             "|---:|---:|---:|---:|---|---:|---:|"]  # fmt: skip
+    by_frame = {r["frame"]: r for r in d["rows"]}
+    for r in d["latency"]:
+        mem = " / ".join(f"{v:,}" for v in by_frame[r["frame"]]["memory_voxels"].values())
+        lines.append(
+            f"| {r['frame']:,} | {r['median_ms']:.0f} ms | {r['p90_ms']:.0f} ms | "
+            f"{r['ratio_to_first']:.2f} | {mem} | {r['fused_voxels']:,} | {r['rss_mib']:.0f} MiB |"
+        )
+    cap = d.get("max_scene_voxels")
+    lines.append("")
+    lines.append(
+        f"({d['frames']:,} frames, {d['points']:,} points per frame, N_max {d['n_max']['0']:,} "
+        f"per level, fused-map cap {'none' if cap is None else f'{cap:,}'}; point memory "
+        f"bounded: {d['bounded']}; RSS over the second half {d['rss_growth_second_half_mib']:+.0f}"
+        f" MiB; commit {d['provenance']['git']['commit'][:10]})"
+    )
+    return "\n".join(lines)
+
+
+def _latency(path: str) -> str:
+    d = _load(path)
+    sv = ", ".join(f"{r['what']}: {r['ms']:.0f} ms" for r in d["sv_steps"])
+    lines = [f"`{path}` ({sv}):", "",
+             "| keyframes seen | online step | SV step | offline re-processing | online / SV "
+             "| offline / online |", "|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for k, r in d["keyframes"].items():
+        lines.append(
+            f"| {k} | {r['online_ms']:.0f} ms | {r['sv_ms']:.0f} ms | {r['offline_ms']:.0f} ms | "
+            f"{r['online_over_sv']:.2f} | {r['offline_over_online']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def latency_semseg() -> str:
+    return _latency("legacy/bench_latency_semseg_stop7.json")
+
+
+def latency_detection() -> str:
+    return _latency("legacy/bench_latency_detection_stop7.json")
+
+
+def latency_detection_shipped() -> str:
+    return _latency("legacy/bench_latency_detection_shipped_stop8.json")
+
+
+RENDERERS: dict[str, Callable[[], str]] = {
+    "latency_semseg": latency_semseg,
+    "latency_detection": latency_detection,
+    "latency_detection_shipped": latency_detection_shipped,
+    "online_semseg": online_semseg,
+    "online_detection": online_detection,
+    "sv_semseg": sv_semseg,
+    "sv_detection": sv_detection,
+    "memory": memory,
+}
+
+
+def render(readme: str, renderers: dict[str, Callable[[], str]] | None = None) -> str:
+    """README text with every results block re-rendered (unknown block names are an error)."""
+    renderers = RENDERERS if renderers is None else renderers
+
+    def sub(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in renderers:
+            raise KeyError(f"README results block {name!r} has no renderer in {__file__}")
+        return m.group(1) + renderers[name]().rstrip("\n") + "\n" + m.group(4)
+
+    return BLOCK.sub(sub, readme)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="only check; exit 1 if out of date")
+    ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    args = ap.parse_args()
+    text = args.readme.read_text()
+    new = render(text)
+    if args.check:
+        if new != text:
+            print(f"{args.readme}: result tables differ from benchmarks/results/*.json; run "
+                  "benchmarks/render_readme.py", file=sys.stderr)  # fmt: skip
+            return 1
+        return 0
+    sys.path.insert(0, str(ROOT / "src"))
+    from online3d.fileio import atomic_write_text
+
+    atomic_write_text(args.readme, new)
+    print(f"rendered {len(BLOCK.findall(text))} result blocks into {args.readme}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

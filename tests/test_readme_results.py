@@ -1,0 +1,62 @@
+"""README's result tables are the saved JSON, rendered; every new JSON row carries provenance."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    spec = importlib.util.spec_from_file_location(
+        "render_readme", ROOT / "benchmarks/render_readme.py"
+    )
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_readme_tables_equal_the_saved_json(renderer):
+    readme = (ROOT / "README.md").read_text()
+    names = {m.group("name") for m in renderer.BLOCK.finditer(readme)}
+    assert names == set(renderer.RENDERERS), "every renderer has its README block and back"
+    rendered = renderer.render(readme)
+    assert rendered == readme, "README is out of date: run benchmarks/render_readme.py"
+
+
+def test_a_changed_figure_is_caught(renderer):
+    readme = (ROOT / "README.md").read_text()
+    m = next(renderer.BLOCK.finditer(readme))
+    body = m.group("body")
+    edited = readme.replace(body, body.replace("1", "7", 1), 1)
+    assert edited != readme and renderer.render(edited) == readme
+
+
+@pytest.mark.parametrize("name", ["online_semseg.json", "online_detection.json"])
+def test_every_benchmark_row_has_provenance(name):
+    d = json.loads((RESULTS / name).read_text())
+    assert d["methods"], name
+    for m in d["methods"]:
+        p = m["provenance"]
+        assert len(p["git"]["commit"]) == 40, m["name"]
+        (run,) = p["runs"].values()
+        assert run["config"]["name"], m["name"]
+        assert run["weights"] and all(len(h) == 64 for h in run["weights"].values()), m["name"]
+        assert p["software"]["torch"] and p["software"]["spconv"]
+        assert p["machine"]["cpu_count"] >= 1
+        assert p["data"], m["name"]
+
+
+def test_legacy_rows_name_their_config():
+    for path in (RESULTS / "legacy").glob("online_*.json"):
+        d = json.loads(path.read_text())
+        assert d["legacy"]["note"]
+        for m in d["methods"]:
+            assert (ROOT / m["config"]).is_file(), (path.name, m["name"])
