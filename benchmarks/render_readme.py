@@ -152,7 +152,28 @@ def latency_detection_shipped() -> str:
     return _latency("legacy/bench_latency_detection_shipped_stop8.json")
 
 
+def fuzz() -> str:
+    d = _load("bench_fuzz.json")
+    cols = ("n", "skipped", "crashes", "state_changes", "wrongly_accepted", "wrongly_skipped")
+    lines = ["| kind | expected | events | skipped | crashes | state changes | corrupt accepted "
+             "| valid skipped |", "|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for kind, k in d["kinds"].items():
+        lines.append(f"| {kind} | {k['expect']} | " + " | ".join(f"{k[c]:,}" for c in cols) + " |")
+    t = d["total"]
+    lines.append("| **total** | | " + " | ".join(f"**{t[c]:,}**" for c in cols) + " |")
+    lines.append("")
+    lines.append(
+        f"({t['n']:,} events in {t['seconds']:.0f} s: {t['fps_overall']:.1f} events/s overall, "
+        f"{t['ms_per_valid_frame']:.0f} ms per valid frame ({d['args']['num_points']:,} points, "
+        f"{d['torch_threads']} thread), {t['ms_per_corrupt_event']:.1f} ms per corrupt event "
+        f"including the state comparison; goal of 0 crashes and 0 state changes met: "
+        f"{d['goal_met']}; commit {d['git_commit'][:10]})"
+    )
+    return "\n".join(lines)
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
+    "fuzz": fuzz,
     "latency_semseg": latency_semseg,
     "latency_detection": latency_detection,
     "latency_detection_shipped": latency_detection_shipped,

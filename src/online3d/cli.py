@@ -211,10 +211,10 @@ def _dispatch(args: argparse.Namespace) -> int:
 def _run_sequence(args: argparse.Namespace) -> int:
     """``online3d run``: stream a recorded sequence through the online perceiver.
 
-    As ``online3d.demo.run_stream_command``, plus gravity alignment: the reader is opened with
-    ``open_sequence(..., gravity=args.gravity)``, so the perceiver fuses (and scene.png /
-    stream.rrd show) the scene in the aligned world, and ``summary.json`` gets a ``gravity``
-    entry with the transform used (``T_align``: original world -> reported world).
+    The reader is opened with ``open_sequence(..., gravity=args.gravity)``, so the perceiver
+    fuses (and scene.png / stream.rrd show) the scene in the aligned world, and
+    ``summary.json`` gets a ``gravity`` entry with the transform used (``T_align``: original
+    world -> reported world).
     """
     from pathlib import Path
 

@@ -262,24 +262,3 @@ def run_demo_command(args: Any) -> int:
     summary["seconds"] = time.perf_counter() - t0
     _print_summary(summary, out)
     return 0
-
-
-def run_stream_command(args: Any) -> int:
-    from online3d.data.readers import open_sequence
-
-    torch.set_num_threads(args.threads)
-    kwargs = {}
-    if args.keyframe_interval > 1:
-        kwargs["keyframe_interval"] = args.keyframe_interval
-    reader = open_sequence(args.input, **kwargs)
-    det = args.detector if args.detector and Path(args.detector).exists() else None
-    perceivers = {
-        "online": OnlinePerceiver.from_checkpoint(
-            args.checkpoint, args.device, args.points, detector=det
-        )
-    }
-    out = Path(args.out)
-    summary = run_perception(perceivers, reader, out, f"{reader.name}", progress=not args.quiet,
-                             total=len(reader))  # fmt: skip
-    _print_summary(summary, out)
-    return 0

@@ -27,7 +27,7 @@ import torch
 
 from online3d.data.frame import Frame, InvalidFrameError
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
-from online3d.factory.runs import load_detector, load_segmenter, test_preprocess
+from online3d.factory.runs import load_detector, load_segmenter, run_preprocess
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.semantic_fusion import FusionSnapshot, SemanticFusion
 from online3d.models.perception.detector import Detector
@@ -183,7 +183,7 @@ class OnlinePerceiver:
             cfg = cfg or det_cfg
         if cfg is None:
             raise ValueError("from_checkpoint: give a segmenter run, a detector run or both")
-        pre = test_preprocess(cfg.data.test, num_points)
+        pre = run_preprocess(cfg.data.test, num_points)
         return cls(model, pre, device, detector=det, max_scene_voxels=max_scene_voxels)
 
     def reset(self) -> None:

@@ -33,13 +33,12 @@ from online3d.data.readers import ScanNetExportReader
 from online3d.eval.provenance import provenance
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import (
-    eval_preprocess,
     preprocess_many,
     run_segmenter_sequence,
     score_fusion,
     split_sequences,
 )
-from online3d.factory.runs import load_segmenter
+from online3d.factory.runs import load_segmenter, run_preprocess
 from online3d.fileio import atomic_write_json
 from online3d.models.heads.semantic_fusion import SemanticFusion
 from online3d.models.perception.segmenter import SemanticSegmenter
@@ -90,8 +89,8 @@ def method_preprocess(config: Any, table: PreprocessConfig) -> PreprocessConfig:
     the table's ``num_points``. A loader that gives no config (a stub) gets ``table``."""
     data = getattr(config, "data", None)
     if data is None:
-        return eval_preprocess(table)
-    return eval_preprocess(data.test, table.num_points)
+        return run_preprocess(table)
+    return run_preprocess(data.test, table.num_points)
 
 
 def method_rows(

@@ -29,8 +29,8 @@ from online3d.data.dataset import SceneBoxes, list_scenes, load_scene_boxes
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.detection import DetectionEvaluator
-from online3d.eval.sequences import eval_preprocess, preprocess_all
-from online3d.factory.runs import load_detector
+from online3d.eval.sequences import preprocess_all
+from online3d.factory.runs import load_detector, run_preprocess
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.perception.detector import Detector
 from online3d.train.checkpoint import (
@@ -281,7 +281,7 @@ def run_eval_detection_command(args: Any) -> int:
     torch.set_num_threads(cfg.train.num_threads)
     root = args.data or cfg.data.val_root
     scenes = list_scenes(root, args.max_scenes or cfg.train.eval_scenes)
-    pre = eval_preprocess(cfg.data.test, args.points)
+    pre = run_preprocess(cfg.data.test, args.points)
     res = evaluate_detector(
         model, scenes, pre, cfg.data.keyframe_interval, cfg.data.label_map,
         cfg.data.min_box_points, detector_mode(model, cfg), device=args.device,

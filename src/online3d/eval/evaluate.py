@@ -23,11 +23,10 @@ from online3d.data.readers import ScanNetExportReader
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import (
     confusion_of,
-    eval_preprocess,
     preprocess_all,
     run_segmenter_sequence,
 )
-from online3d.factory.runs import load_segmenter
+from online3d.factory.runs import load_segmenter, run_preprocess
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.train.checkpoint import (
     atomic_write,
@@ -81,7 +80,7 @@ def run_eval_command(args: Any) -> int:
     torch.set_num_threads(cfg.train.num_threads)
     root = args.data or cfg.data.val_root
     scenes = list_scenes(root, args.max_scenes or cfg.train.eval_scenes)
-    pre = eval_preprocess(cfg.data.test, args.points)
+    pre = run_preprocess(cfg.data.test, args.points)
     res = evaluate_segmenter(model, scenes, pre, cfg.data.keyframe_interval, cfg.data.label_map,
                              args.device, progress=not args.quiet)  # fmt: skip
     for name, table in res["tables"].items():

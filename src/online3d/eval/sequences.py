@@ -9,7 +9,6 @@ ground-truth label of its points; unlabelled voxels are ignored.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -121,18 +120,6 @@ def score_fusion(
     keys, gt = voxel_ground_truth(pts, labs, fusion_voxel, num_classes)
     pred = fusion.labels_of_keys(keys) if len(fusion) else torch.zeros_like(gt)
     return SequenceResult(pred.numpy(), gt.numpy(), latencies or [])
-
-
-def eval_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
-    """A run's evaluation sampling (its ``data.test``: depth range, image size), optionally
-    with another number of points per frame. ``image_size`` is normalised to a tuple of ints
-    (configs read from JSON may hold a list), so equal settings compare and hash equal."""
-    size = None if config.image_size is None else tuple(int(v) for v in config.image_size)
-    return dataclasses.replace(
-        config,
-        num_points=num_points or config.num_points,
-        image_size=size,  # type: ignore[arg-type]
-    )
 
 
 def preprocess_all(frames: Iterable[Frame], config: PreprocessConfig) -> list[FrameInput]:

@@ -64,7 +64,7 @@ def load_detector(
     return model.to(device).eval(), cfg
 
 
-def test_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
+def run_preprocess(config: PreprocessConfig, num_points: int | None = None) -> PreprocessConfig:
     """A run's test-time sampling (its ``data.test``: depth range, image size), optionally
     with another number of points per frame. ``image_size`` is normalised to a tuple of ints
     (configs read from JSON may hold a list), so equal settings compare and hash equal."""
