@@ -172,7 +172,27 @@ def fuzz() -> str:
     return "\n".join(lines)
 
 
+def setup_demo() -> str:
+    d = _load("setup_demo.json")
+    demo = d["demo"]
+    on, sv = demo["methods"]["online"], demo["methods"]["single-view"]
+    sc = demo["scene"]
+    return (
+        f"On this 2-core machine a fresh clone's set-up (`make venv`) took "
+        f"{d['setup_seconds']:.0f} s and the demo (`make demo`: {demo['frames']} frames, both "
+        f"tasks, online and single-view) {d['demo_seconds']:.0f} s "
+        f"(`benchmarks/bench_setup.py` -> `benchmarks/results/setup_demo.json`; pip's cache "
+        f"was warm). The demo's scene is one {sc['room_type']} with {sc['objects']} objects; on "
+        f"it the online models score mIoU {_pct(on['miou'])} (single-view "
+        f"{_pct(sv['miou'])}), mAP@0.25 {_pct(on['map25'])} ({_pct(sv['map25'])}) and mAP@0.5 "
+        f"{_pct(on['map50'])} ({_pct(sv['map50'])}), median step {on['median_latency_ms']:.0f} "
+        f"ms ({sv['median_latency_ms']:.0f} ms) with both tasks. A single scene says little: "
+        f"the comparison to trust is the 6-scene benchmark below."
+    )
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
+    "setup_demo": setup_demo,
     "fuzz": fuzz,
     "latency_semseg": latency_semseg,
     "latency_detection": latency_detection,

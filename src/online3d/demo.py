@@ -25,6 +25,7 @@ from online3d.data.frame import Frame
 from online3d.data.preprocess import preprocess_frame
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import sequence_boxes
+from online3d.eval.provenance import provenance
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import voxel_ground_truth
 from online3d.fileio import atomic_write_json
@@ -260,5 +261,12 @@ def run_demo_command(args: Any) -> int:
         scene_boxes=SceneBoxes(boxes, classes, instances),
     )
     summary["seconds"] = time.perf_counter() - t0
+    summary["scene"] = {"name": scene.name, "room_type": scene.room_type,
+                        "objects": len(scene.objects)}  # fmt: skip
+    runs = [r for r in (args.checkpoint, det_online, args.sv_checkpoint, args.sv_detector) if r]
+    summary["provenance"] = provenance(
+        runs, None, data_seeds={"synth_seed": args.seed, "synth_index": 0, "frames": args.frames}
+    )
+    atomic_write_json(out / "summary.json", summary, indent=2)
     _print_summary(summary, out)
     return 0
