@@ -191,7 +191,17 @@ def setup_demo() -> str:
     )
 
 
+def synth() -> str:
+    d = _load("bench_synth.json")
+    return (
+        f"`benchmarks/bench_synth.py` ({d['frames']} frames at {d['width']}x{d['height']}, all "
+        f"files written, one {d['room_type']}): **{d['seconds']:.1f} s on this 2-core machine** "
+        f"(target {d['target_s']:.0f} s; `benchmarks/results/bench_synth.json`)."
+    )
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
+    "synth": synth,
     "setup_demo": setup_demo,
     "fuzz": fuzz,
     "latency_semseg": latency_semseg,

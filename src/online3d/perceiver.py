@@ -51,7 +51,10 @@ class SceneState:
     (later steps copy what they change). Each array is built on first access and cached.
 
     Attributes:
-        points: (M, 3) float32 world metres, one per fused 2 cm voxel.
+        scene: the immutable :class:`FusionSnapshot` the arrays below are read from;
+            has_labels: whether the perceiver has a segmenter (else ``labels`` is all -1).
+        points: (M, 3) float32 world metres, one per fused 2 cm voxel (in the stream's world:
+            a gravity-aligned reader's, see ``GravityAligned.T_align``).
         colors: (M, 3) float32 RGB in [0, 1].
         labels: (M,) int64 SCANNET20 class per point (-1 without a segmenter).
         scores: (M, C) float32 fused class scores.
@@ -62,8 +65,6 @@ class SceneState:
         skipped: the frame was rejected; reason: why.
         frame_points: (P, 3) this step's sampled points; frame_scores: (P, C) their class
             scores before fusion (None for a skipped frame or without a segmenter).
-        T_align: (4, 4) float64 world -> reported frame transform the stream was given
-            (identity unless the stream was gravity-aligned).
     """
 
     scene: FusionSnapshot
@@ -78,7 +79,6 @@ class SceneState:
     reason: str = ""
     frame_points: np.ndarray | None = None
     frame_scores: np.ndarray | None = None
-    T_align: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     @cached_property
     def points(self) -> np.ndarray:
