@@ -51,6 +51,15 @@ class AdapterConfig:
             [stem, c2, c3, c4, c5]).
         to2d: 3D-to-2D adapters feeding the image adapters; image level ``image_levels[i]``
             reads point level ``to2d_point_levels[i]``.
+        scale: neighbour box enlargement ``s`` of the point adapters (paper 2.5; >= 1, and 1
+            queries exactly the frame's own box).
+        memory_merge: point memory merge of a voxel present in memory and in the frame:
+            "max" (channel-wise max, the paper) or "replace" (the frame's feature: the
+            ablation without voxel max-pooling).
+        image_shift: the image adapters shift the previous frame's cached C'/tau channels
+            in (paper); False = the ablation without the temporal shift.
+
+    Old JSON configs without ``memory_merge`` / ``image_shift`` load with the defaults.
     """
 
     point: bool = True
@@ -63,6 +72,19 @@ class AdapterConfig:
     queue_length: int = 50
     max_voxels: int = 100_000
     tau: int = 8
+    memory_merge: str = "max"
+    image_shift: bool = True
+
+    def __post_init__(self) -> None:
+        from online3d.models.adapters.memory import MERGE_RULES
+
+        if self.memory_merge not in MERGE_RULES:
+            raise ConfigError(
+                f"AdapterConfig.memory_merge must be one of {list(MERGE_RULES)}, "
+                f"got {self.memory_merge!r}"
+            )
+        if not self.scale >= 1.0:
+            raise ConfigError(f"AdapterConfig.scale (s) must be >= 1, got {self.scale!r}")
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,9 @@ def build_adapters(
     point = {}
     if cfg.point:
         point = {
-            j: PointMemoryAdapter(point_channels[j], cfg.scale, cfg.max_voxels, cfg.queue_length)
+            j: PointMemoryAdapter(
+                point_channels[j], cfg.scale, cfg.max_voxels, cfg.queue_length, cfg.memory_merge
+            )
             for j in cfg.point_levels
         }
     image: dict[int, ImageMemoryAdapter] = {}
@@ -48,7 +50,7 @@ def build_adapters(
                 f"{cfg.to2d_point_levels} vs {cfg.image_levels}"
             )
         for i, lvl in enumerate(cfg.image_levels):
-            adapter = ImageMemoryAdapter(image_channels[lvl], cfg.tau)
+            adapter = ImageMemoryAdapter(image_channels[lvl], cfg.tau, cfg.image_shift)
             image[lvl] = adapter
             if cfg.to2d and cfg.point:
                 src = cfg.to2d_point_levels[i]

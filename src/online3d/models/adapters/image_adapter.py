@@ -4,6 +4,8 @@ Image adapter, per adapted image level with C channels (C' = C / 2):
     y = R1(f) (+ 3D-to-2D features);  cache_t = y[:, :C'/tau];  y[:, :C'/tau] = cache_{t-1}
     f' = f + R2(BN(conv3x3(ReLU(BN(conv3x3(y))))))
 with R2 zero-initialised (only R2: zeroing every layer would leave them all without gradient).
+With ``temporal_shift=False`` (config ``image_shift``; the ablation without the shift) the
+first C'/tau channels keep the current frame's values: the output of frame t ignores t-1.
 
 3D-to-2D adapter: the point memory of a level (state after t-1) is projected into the
 current camera, quantised to the image level's stride, max-pooled per pixel, aggregated by two
@@ -26,13 +28,17 @@ class ImageMemoryAdapter(nn.Module):
     Args:
         channels: C of the level.
         tau: shift ratio (paper 8): C' / tau channels are cached and shifted in.
+        temporal_shift: replace those channels by the previous frame's cache (paper: yes).
+            False: they keep the current frame's values (the rest of the block is unchanged;
+            the cache is still returned, so the stream state keeps its layout).
     """
 
-    def __init__(self, channels: int, tau: int = 8) -> None:
+    def __init__(self, channels: int, tau: int = 8, temporal_shift: bool = True) -> None:
         super().__init__()
         inner = max(channels // 2, 1)
         self.inner = inner
         self.shift = max(inner // tau, 1)
+        self.temporal_shift = temporal_shift
         self.r1 = nn.Conv2d(channels, inner, 1, bias=False)
         self.body = nn.Sequential(
             nn.Conv2d(inner, inner, 3, padding=1, bias=False),
@@ -55,7 +61,8 @@ class ImageMemoryAdapter(nn.Module):
 
         Args:
             x: (B, C, h, w) features of frame t.
-            cache: (B, C'/tau, h, w) cached channels of frame t-1, or None (zeros).
+            cache: (B, C'/tau, h, w) cached channels of frame t-1, or None (zeros); unused
+                when ``temporal_shift`` is False.
             extra: optional (B, C', h, w) 3D-to-2D features added to R1's output.
 
         Returns:
@@ -65,9 +72,10 @@ class ImageMemoryAdapter(nn.Module):
         if extra is not None:
             y = y + extra
         new_cache = y[:, : self.shift]
-        if cache is None or cache.shape != new_cache.shape:
-            cache = torch.zeros_like(new_cache)
-        y = torch.cat([cache, y[:, self.shift :]], dim=1)
+        if self.temporal_shift:
+            if cache is None or cache.shape != new_cache.shape:
+                cache = torch.zeros_like(new_cache)
+            y = torch.cat([cache, y[:, self.shift :]], dim=1)
         return x + self.r2(self.body(y)), new_cache
 
 

@@ -4,7 +4,9 @@ The memory is a set of voxels on the level's world grid, each with a feature vec
 timestamp of the newest frame that touched it. Per frame t:
 
 1. the level's features V_t (one row per voxel of the frame) are merged in: voxels present in
-   both take the channel-wise max, new voxels are inserted, touched voxels get timestamp t;
+   both take the channel-wise max (``merge_rule="max"``, the paper's voxel max-pooling) or the
+   frame's feature (``"replace"``, the paper's ablation without max-pooling), new voxels are
+   inserted, touched voxels get timestamp t;
 2. when the memory holds more than ``max_voxels``, voxels older than ``t - l + 1`` are dropped
    (the paper's dequeue). If that is not enough (a very large fresh view), the oldest voxels
    are dropped until ``max_voxels`` remain, so the size is a hard bound;
@@ -24,6 +26,9 @@ import torch
 
 from online3d.sparse import coords_to_keys, lookup
 
+MERGE_RULES = ("max", "replace")
+"""How a voxel present in memory and in the frame is merged: channel-wise max, or the frame's."""
+
 
 class PointMemory:
     """Voxel memory of one level.
@@ -32,14 +37,29 @@ class PointMemory:
         coords: (M, 4) int64 ``(batch, x, y, z)`` world voxel coordinates at the level's grid.
         features: (M, C) float.
         timestamps: (M,) int64 frame step of the newest update.
+
+    Args:
+        channels: C.
+        max_voxels: the size bound N_max.
+        queue_length: ``l``: voxels older than ``t - l + 1`` may be dequeued.
+        merge_rule: one of :data:`MERGE_RULES`: ``"max"`` (default, the paper) keeps the
+            channel-wise max of a voxel present in memory and in the frame; ``"replace"``
+            keeps the frame's feature (the ablation "remove voxel maxpooling").
     """
 
-    def __init__(self, channels: int, max_voxels: int, queue_length: int = 50) -> None:
+    def __init__(
+        self, channels: int, max_voxels: int, queue_length: int = 50, merge_rule: str = "max"
+    ) -> None:
         if max_voxels < 1:
             raise ValueError(f"max_voxels must be positive, got {max_voxels}")
+        if merge_rule not in MERGE_RULES:
+            raise ValueError(
+                f"memory merge_rule must be one of {list(MERGE_RULES)}, got {merge_rule!r}"
+            )
         self.channels = channels
         self.max_voxels = max_voxels
         self.queue_length = queue_length
+        self.merge_rule = merge_rule
         self.reset()
 
     def reset(self) -> None:
@@ -55,7 +75,7 @@ class PointMemory:
         return coords_to_keys(coords[:, 1:], coords[:, 0])
 
     def merge(self, coords: torch.Tensor, features: torch.Tensor, t: int) -> torch.Tensor:
-        """Merge a frame's voxels (channel-wise max) and tag them with ``t``.
+        """Merge a frame's voxels (by :attr:`merge_rule`) and tag them with ``t``.
 
         Args:
             coords: (N, 4) int64 unique ``(batch, x, y, z)`` voxels of frame t.
@@ -78,7 +98,10 @@ class PointMemory:
         merged = self.features
         if bool(old.any()):
             idx = rows[old]
-            updated = torch.maximum(merged.index_select(0, idx), features[old])
+            if self.merge_rule == "max":
+                updated = torch.maximum(merged.index_select(0, idx), features[old])
+            else:  # "replace": the frame's feature wins
+                updated = features[old]
             merged = merged.index_copy(0, idx, updated)
         self.features = torch.cat([merged, features[new]], dim=0)
         self.coords = torch.cat([self.coords, coords[new]], dim=0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from online3d.models.adapters.memory import PointMemory
+from online3d.models.adapters.memory import MERGE_RULES, PointMemory
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
 
@@ -50,23 +50,39 @@ class PointMemoryAdapter(nn.Module):
 
     Args:
         channels: the level's feature channels.
-        scale: neighbour box enlargement ``s`` (paper 2.5).
+        scale: neighbour box enlargement ``s`` (paper 2.5; must be >= 1: the box always
+            holds the frame's own voxels; 1 = exactly the frame's box).
         max_voxels: memory bound N_max.
         queue_length: ``l`` (paper 50): voxels older than ``t - l + 1`` may be dequeued.
+        memory_merge: merge rule of the memories it creates (:data:`MERGE_RULES`):
+            ``"max"`` (paper) or ``"replace"`` (ablation without voxel max-pooling).
     """
 
     def __init__(
-        self, channels: int, scale: float = 2.5, max_voxels: int = 200_000, queue_length: int = 50
+        self,
+        channels: int,
+        scale: float = 2.5,
+        max_voxels: int = 200_000,
+        queue_length: int = 50,
+        memory_merge: str = "max",
     ) -> None:
         super().__init__()
+        if not scale >= 1.0:
+            raise ValueError(f"point adapter scale s must be >= 1, got {scale}")
+        if memory_merge not in MERGE_RULES:
+            raise ValueError(
+                f"point adapter memory_merge must be one of {list(MERGE_RULES)}, "
+                f"got {memory_merge!r}"
+            )
         self.channels = channels
         self.scale = scale
         self.max_voxels = max_voxels
         self.queue_length = queue_length
+        self.memory_merge = memory_merge
         self.block = MemoryAggregation(channels)
 
     def new_memory(self) -> PointMemory:
-        return PointMemory(self.channels, self.max_voxels, self.queue_length)
+        return PointMemory(self.channels, self.max_voxels, self.queue_length, self.memory_merge)
 
     def forward(
         self,
