@@ -103,8 +103,8 @@ def sv_detection() -> str:
     return "\n".join(lines)
 
 
-def memory() -> str:
-    d = _load("bench_memory.json")
+def memory(path: str = "bench_memory.json") -> str:
+    d = _load(path)
     lines = ["| frames | step (median) | p90 | / frame " + str(d["latency"][0]["frame"]) +
              " | memory voxels per level | fused scene voxels | RSS |",
              "|---:|---:|---:|---:|---|---:|---:|"]  # fmt: skip
@@ -165,7 +165,8 @@ def fuzz() -> str:
     lines.append(
         f"({t['n']:,} events in {t['seconds']:.0f} s: {t['fps_overall']:.1f} events/s overall, "
         f"{t['ms_per_valid_frame']:.0f} ms per valid frame ({d['args']['num_points']:,} points, "
-        f"{d['torch_threads']} thread), {t['ms_per_corrupt_event']:.1f} ms per corrupt event "
+        f"{d['torch_threads']} torch thread(s)), "
+        f"{t['ms_per_corrupt_event']:.1f} ms per corrupt event "
         f"including the state comparison; goal of 0 crashes and 0 state changes met: "
         f"{d['goal_met']}; commit {d['git_commit'][:10]})"
     )
@@ -200,7 +201,12 @@ def synth() -> str:
     )
 
 
+def memory_scene_cap() -> str:
+    return memory("bench_memory_scene_cap.json")
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
+    "memory_scene_cap": memory_scene_cap,
     "synth": synth,
     "setup_demo": setup_demo,
     "fuzz": fuzz,
