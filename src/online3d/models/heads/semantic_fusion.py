@@ -215,7 +215,8 @@ class SemanticFusion:
         new_keys = uk[new].tolist()
         chunk_of = rows // CHUNK_ROWS
         touched, tinv = torch.unique(chunk_of, return_inverse=True)
-        stacked = [self._chunk_or_empty(base, int(i)) for i in touched.tolist()]
+        stacked = [base.chunks[i] if i < len(base.chunks) else self._empty_chunk()
+                   for i in touched.tolist()]  # fmt: skip
         sk, ss, su, sc = (torch.cat([s[j] for s in stacked]) for j in range(4))
         local = tinv * CHUNK_ROWS + rows % CHUNK_ROWS
         old = ~new
@@ -263,9 +264,8 @@ class SemanticFusion:
         """Add one frame (:meth:`prepare` then :meth:`commit`); arguments as :meth:`prepare`."""
         self.commit(self.prepare(points, scores, colors, camera))
 
-    def _chunk_or_empty(self, snap: FusionSnapshot, i: int) -> tuple[torch.Tensor, ...]:
-        if i < len(snap.chunks):
-            return snap.chunks[i]
+    def _empty_chunk(self) -> tuple[torch.Tensor, ...]:
+        """Zeroed ``(keys, scores, sums, counts)`` arrays of one chunk."""
         return (
             torch.zeros((CHUNK_ROWS,), dtype=torch.int64),
             torch.zeros((CHUNK_ROWS, self.num_classes)),
@@ -290,7 +290,7 @@ class SemanticFusion:
         n = len(keys)
         chunks = []
         for s in range(0, n, CHUNK_ROWS):
-            empty = self._chunk_or_empty(FusionSnapshot((), 0, self.num_classes), 0)
+            empty = self._empty_chunk()
             part = (keys, scores, sums, counts)
             m = min(CHUNK_ROWS, n - s)
             for e, p in zip(empty, part, strict=True):
