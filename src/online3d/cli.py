@@ -14,7 +14,14 @@ import sys
 def _add_synth(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="generate SynthRooms scenes in the ScanNet export layout")
     p.add_argument("--scenes", type=int, default=1, help="number of scenes")
-    p.add_argument("--frames", type=int, default=300, help="frames per scene")
+    p.add_argument(
+        "--frames",
+        type=int,
+        nargs="+",
+        default=[300],
+        metavar="N",
+        help="frames per scene; two values MIN MAX draw each scene's length in that range",
+    )
     p.add_argument("--out", required=True, help="output folder (one sub-folder per scene)")
     p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output)")
     p.add_argument("--width", type=int, default=320)

@@ -3,8 +3,11 @@
 On CUDA every layer is plain spconv. On the CPU, spconv's own gather / scatter kernel races
 with more than one OpenMP thread (DESIGN.md section 5, trap 3), so the layers here keep
 spconv's kernel maps (``spconv.pytorch.ops.get_indice_pairs``, native algorithm) and its
-weight layout (``(C_out, *kernel, C_in)``), but compute the convolution with torch
-``index_select`` / ``mm`` / ``index_add_``. Both paths share parameters, so a checkpoint
+weight layout (``(C_out, *kernel, C_in)``), but compute the convolution themselves: the
+kernel map becomes two dense neighbour tables (output -> input and input -> output per
+offset, cached with the map), and the forward pass and both gradients are one row gather
+and one GEMM each (chunked to bound memory). No scatter-add anywhere, so the result is
+bitwise the same for any number of threads. Both paths share parameters, so a checkpoint
 trained on one device runs on the other.
 
 Layer semantics (identical to spconv):
@@ -33,6 +36,131 @@ patch_spconv()
 SparseConvTensor = spconv.SparseConvTensor
 
 
+_GATHER_BUDGET = 1 << 23
+"""Largest gathered block (elements) one chunk of :func:`_gather_gemm` materialises."""
+
+
+def kernel_tables(
+    pairs: torch.Tensor,
+    pair_num: torch.Tensor,
+    num_in: int,
+    num_out: int,
+    subm: bool,
+    inverse: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dense neighbour tables of a kernel map, for both directions of the convolution.
+
+    Every (output site, offset) of a sparse convolution reads at most one input site and
+    every (input site, offset) feeds at most one output site, so a kernel map is two tables.
+
+    Args:
+        pairs: (2, K, P) int32 spconv pair table (row 0 input, row 1 output of the *forward*
+            layer); pair_num: (K,) valid pairs per offset.
+        num_in / num_out: sites on each side of *this* layer.
+        subm: spconv's submanifold layout (first half of the offsets stored, centre implicit;
+            offset ``K-1-k`` is offset ``k`` with the rows swapped).
+        inverse: read the map backwards (an inverse conv onto the strided layer's input).
+
+    Returns:
+        ``gather (num_out, K)`` int64: input row read by each output at each offset, and
+        ``scatter (num_in, K)`` int64: output row fed by each input at each offset; a missing
+        entry holds ``num_in`` (resp. ``num_out``), the row of an appended zero.
+    """
+    kvol = pairs.shape[1]
+    counts = pair_num.tolist()
+    src_row, dst_row = (1, 0) if inverse else (0, 1)
+    gather = torch.full((num_out, kvol), num_in, dtype=torch.int64)
+    scatter = torch.full((num_in, kvol), num_out, dtype=torch.int64)
+    if subm:
+        ids = torch.arange(num_in, dtype=torch.int64)
+        gather[:, kvol // 2] = ids
+        scatter[:, kvol // 2] = ids
+    for k in range(kvol):
+        n = counts[k]
+        if n == 0:
+            continue
+        src = pairs[src_row, k, :n].long()
+        dst = pairs[dst_row, k, :n].long()
+        gather[dst, k] = src
+        scatter[src, k] = dst
+        if subm:  # the mirrored offset, stored implicitly
+            gather[src, kvol - 1 - k] = dst
+            scatter[dst, kvol - 1 - k] = src
+    return gather, scatter
+
+
+def _gather_gemm(features: torch.Tensor, table: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``out[o] = sum_k weight[k] @ features[table[o, k]]`` as gathers and one GEMM per chunk.
+
+    Args:
+        features: (N, C_in); a zero row is appended for the missing entries (``table == N``).
+        table: (M, K) int64 rows into ``features`` (or N).
+        weight: (K * C_in, C_out).
+
+    Returns:
+        (M, C_out).
+    """
+    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
+    m, kvol = table.shape
+    width = kvol * features.shape[1]
+    step = max(1, _GATHER_BUDGET // max(width, 1))
+    if m <= step:
+        return padded.index_select(0, table.reshape(-1)).view(m, width) @ weight
+    out = features.new_empty((m, weight.shape[1]))
+    for a in range(0, m, step):
+        rows = table[a : a + step]
+        out[a : a + len(rows)] = padded.index_select(0, rows.reshape(-1)).view(-1, width) @ weight
+    return out
+
+
+def _gathered_t_mm(features: torch.Tensor, table: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``sum_o features[table[o]]^T grad[o]``: (K * C_in, C_out), chunked like
+    :func:`_gather_gemm`."""
+    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
+    m, kvol = table.shape
+    width = kvol * features.shape[1]
+    step = max(1, _GATHER_BUDGET // max(width, 1))
+    total = grad.new_zeros((width, grad.shape[1]))
+    for a in range(0, m, step):
+        rows = table[a : a + step]
+        g = padded.index_select(0, rows.reshape(-1)).view(-1, width)
+        total += g.t() @ grad[a : a + len(rows)]
+    return total
+
+
+class _TableConv(torch.autograd.Function):
+    """Sparse convolution over neighbour tables; forward and both gradients are gathers and
+    GEMMs (no scatter-add), so they are deterministic for any thread count."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        features: torch.Tensor,
+        weight: torch.Tensor,
+        gather: torch.Tensor,
+        scatter: torch.Tensor,
+    ) -> torch.Tensor:
+        c_out, kvol, c_in = weight.shape
+        ctx.save_for_backward(features, weight, gather, scatter)
+        return _gather_gemm(features, gather, weight.permute(1, 2, 0).reshape(kvol * c_in, c_out))
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        features, weight, gather, scatter = ctx.saved_tensors
+        c_out, kvol, c_in = weight.shape
+        grad_out = grad_out.contiguous()
+        grad_features = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            w_t = weight.permute(1, 0, 2).reshape(kvol * c_out, c_in)
+            grad_features = _gather_gemm(grad_out, scatter, w_t)
+        if ctx.needs_input_grad[1]:
+            gw = _gathered_t_mm(features, gather, grad_out)  # (K * C_in, C_out)
+            grad_weight = gw.view(kvol, c_in, c_out).permute(2, 0, 1).contiguous()
+        return grad_features, grad_weight, None, None
+
+
 def _gather_mm_scatter(
     features: torch.Tensor,
     weight: torch.Tensor,
@@ -41,6 +169,7 @@ def _gather_mm_scatter(
     num_out: int,
     subm: bool,
     inverse: bool,
+    tables: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Convolution over a kernel map.
 
@@ -54,29 +183,35 @@ def _gather_mm_scatter(
         subm: spconv stores submanifold maps for the first half of the offsets only; the
             centre is the identity and offset ``K-1-k`` is offset ``k`` with rows swapped.
         inverse: use the map backwards (input row 1, output row 0), as an inverse conv.
+        tables: :func:`kernel_tables` of this map when already built (they are cached with
+            the kernel map and shared by the layers of one ``indice_key``).
 
     Returns:
         (num_out, C_out) output features.
     """
-    c_out, kvol, _ = weight.shape
-    counts = pair_num.tolist()
-    src_row, dst_row = (1, 0) if inverse else (0, 1)
-    if subm:
-        out = features @ weight[:, kvol // 2, :].t()  # centre offset: identity map
-    else:
-        out = features.new_zeros((num_out, c_out))
-    # One in-place index_add_ per offset: measured faster on CPU than a single large
-    # scatter of the concatenated products, and deterministic (serial accumulation order).
-    for k in range(kvol):
-        n = counts[k]
-        if n == 0:
-            continue
-        src = pairs[src_row, k, :n].long()
-        dst = pairs[dst_row, k, :n].long()
-        out.index_add_(0, dst, features.index_select(0, src) @ weight[:, k, :].t())
-        if subm:  # spconv stores the mirrored offset K-1-k implicitly
-            out.index_add_(0, src, features.index_select(0, dst) @ weight[:, kvol - 1 - k, :].t())
-    return out
+    if tables is None:
+        tables = kernel_tables(pairs, pair_num, features.shape[0], num_out, subm, inverse)
+    return _TableConv.apply(features, weight, *tables)
+
+
+def _cached_tables(
+    datas: IndiceData | None,
+    pairs: torch.Tensor,
+    pair_num: torch.Tensor,
+    num_in: int,
+    num_out: int,
+    subm: bool,
+    inverse: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`kernel_tables`, kept on spconv's kernel-map record when there is one."""
+    key = "_online3d_tables_inverse" if inverse else "_online3d_tables"
+    cached = getattr(datas, key, None) if datas is not None else None
+    if cached is not None and cached[0].shape == (num_out, pairs.shape[1]):
+        return cached
+    tables = kernel_tables(pairs, pair_num, num_in, num_out, subm, inverse)
+    if datas is not None:
+        setattr(datas, key, tables)
+    return tables
 
 
 class _CpuConvMixin:
@@ -149,7 +284,7 @@ def _cpu_conv_forward(m: spconv.SparseConvolution, x: SparseConvTensor) -> Spars
             m.transposed,
         )
         if m.indice_key is not None:
-            indice_dict[m.indice_key] = IndiceData(
+            datas = indice_dict[m.indice_key] = IndiceData(
                 out_ids,
                 indices,
                 pairs,
@@ -163,8 +298,12 @@ def _cpu_conv_forward(m: spconv.SparseConvolution, x: SparseConvTensor) -> Spars
                 padding=m.padding,
                 dilation=m.dilation,
             )
+    num_out = int(out_ids.shape[0])
+    tables = _cached_tables(
+        datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
+    )
     out = _gather_mm_scatter(
-        features.contiguous(), weight, pairs, pair_num, int(out_ids.shape[0]), m.subm, m.inverse
+        features.contiguous(), weight, pairs, pair_num, num_out, m.subm, m.inverse, tables
     )
     if m.bias is not None:
         out = out + m.bias

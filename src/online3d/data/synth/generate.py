@@ -11,6 +11,7 @@ layout (see :mod:`online3d.data.synth.writer`); ``online3d synth`` calls
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -39,6 +40,9 @@ class SynthConfig:
 
     Attributes:
         frames, width, height: scan length and image size (pixels).
+        frames_max: when set, each scene's length is drawn uniformly in
+            ``frames .. frames_max`` (from the scene's seed and index only), so a data set
+            holds streams of different lengths.
         pose_jitter: std (metres / radians) of the noise on the *written* poses; 0 = exact.
         depth_noise: add distance-dependent Gaussian depth noise.
         dropout: drop depth (0) out of range, at grazing angles, on glass, at depth edges and
@@ -53,6 +57,7 @@ class SynthConfig:
     """
 
     frames: int = 300
+    frames_max: int | None = None
     width: int = 320
     height: int = 240
     pose_jitter: float = 0.0
@@ -74,6 +79,10 @@ class SynthConfig:
             raise ValueError(
                 f"SynthConfig: need frames >= 1 and an image of at least 8x8, got "
                 f"frames={self.frames}, {self.width}x{self.height}"
+            )
+        if self.frames_max is not None and self.frames_max < self.frames:
+            raise ValueError(
+                f"SynthConfig: frames_max ({self.frames_max}) must be >= frames ({self.frames})"
             )
         if self.pose_jitter < 0 or self.point_spacing <= 0:
             raise ValueError(
@@ -144,8 +153,17 @@ class SynthScene:
 
     @classmethod
     def sample(cls, seed: int, index: int, config: SynthConfig | None = None) -> SynthScene:
-        """Scene ``index`` of ``seed`` (seed, index >= 0); depends on nothing else but config."""
-        return cls(int(seed), int(index), config or SynthConfig(), sample_layout(seed, index))
+        """Scene ``index`` of ``seed`` (seed, index >= 0); depends on nothing else but config.
+
+        With ``config.frames_max`` set, the scene's length is drawn first (and the scene gets
+        a config with that fixed ``frames``); without it, a scene is the same as before.
+        """
+        config = config or SynthConfig()
+        if config.frames_max is not None:
+            rng = np.random.default_rng([seed, index, 5])
+            n = int(rng.integers(config.frames, config.frames_max + 1))
+            config = dataclasses.replace(config, frames=n, frames_max=None)
+        return cls(int(seed), int(index), config, sample_layout(seed, index))
 
     @property
     def room_type(self) -> str:
@@ -352,9 +370,13 @@ def generate_dataset(
 
 def run_synth_command(args: argparse.Namespace) -> int:
     """``online3d synth``: generate scenes from parsed CLI arguments; returns 0 on success."""
+    if len(args.frames) > 2:
+        print("online3d synth: --frames takes N or MIN MAX", file=sys.stderr)
+        return 2
     try:
         config = SynthConfig(
-            frames=args.frames,
+            frames=args.frames[0],
+            frames_max=args.frames[1] if len(args.frames) == 2 else None,
             width=args.width,
             height=args.height,
             pose_jitter=args.pose_jitter,
@@ -366,8 +388,12 @@ def run_synth_command(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"online3d synth: {e}", file=sys.stderr)
         return 2
+    lengths = (
+        str(config.frames) if config.frames_max is None
+        else f"{config.frames}-{config.frames_max}"
+    )  # fmt: skip
     print(
-        f"wrote {len(paths)} SynthRooms scene(s) ({config.frames} frames, "
+        f"wrote {len(paths)} SynthRooms scene(s) ({lengths} frames, "
         f"{config.width}x{config.height}) to {Path(args.out).resolve()}"
     )
     return 0

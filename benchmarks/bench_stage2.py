@@ -1,0 +1,152 @@
+"""Stage-2 training speed: the code of a baseline commit against the working tree, in one run.
+
+For each stage-2 config (default: the shipped semantic and detection adapter recipes) it
+trains a few steps with the baseline commit's code (checked out into a temporary git
+worktree) and with this checkout's code, alternating baseline / current for ``--rounds``
+rounds so that both see the same machine load. Each run is a fresh process that starts from
+the same single-view run and reads the same clips (steps are seeded by their index); the
+first ``--warmup`` steps are not timed. Timing comes from the run's own ``log.jsonl``
+(``log_every = 1``: cumulative steps per second after each step), which both versions write.
+
+    .venv/bin/python benchmarks/bench_stage2.py --baseline a3d3ad8
+    # -> benchmarks/results/bench_stage2.json, a table on stdout
+
+Needs ``data/synth_train`` and the single-view runs ``runs/{semseg,det}_synth_sv`` (README,
+"Reproducing the benchmark").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from online3d.eval.provenance import provenance  # noqa: E402
+from online3d.fileio import atomic_write_json  # noqa: E402
+
+CONFIGS = (
+    "configs/semseg_synth_online_adapters.json",
+    "configs/det_synth_online_adapters_long.json",
+)
+
+RUNNER = r"""
+import json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from online3d.config import load_experiment, replace
+cfg = load_experiment(sys.argv[2])
+steps, out = int(sys.argv[3]), Path(sys.argv[4])
+train = replace(cfg.train, steps=steps, log_every=1, checkpoint_every=10**9,
+                init_from=sys.argv[5])
+cfg = replace(cfg, train=train, data=replace(cfg.data, train_root=sys.argv[6]))
+if cfg.task == "semseg":
+    from online3d.train.semseg import train_semseg as train
+else:
+    from online3d.train.detection import train_detection as train
+train(cfg, out, progress=False)
+"""
+
+
+def _timed_steps(log: Path, warmup: int) -> tuple[float, int]:
+    """Seconds spent on the steps after ``warmup`` and their count, from ``log.jsonl``."""
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r.get("phase") == "main"]
+    elapsed = {int(r["step"]): int(r["step"]) / float(r["it_per_s"]) for r in rows}
+    last = max(elapsed)
+    if warmup not in elapsed or last <= warmup:
+        raise SystemExit(f"{log}: the log has no step {warmup} or nothing after it")
+    return elapsed[last] - elapsed[warmup], last - warmup
+
+
+def _run_once(src: Path, config: Path, steps: int, init: Path, data: Path, work: Path,
+              warmup: int, threads: int) -> float:  # fmt: skip
+    out = work / "run"
+    shutil.rmtree(out, ignore_errors=True)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(src))
+    done = subprocess.run(
+        [sys.executable, "-c", RUNNER, str(src), str(config), str(steps), str(out), str(init),
+         str(data)],
+        capture_output=True, text=True, env=env,
+    )  # fmt: skip
+    if done.returncode != 0:
+        raise SystemExit(f"training with {src} failed:\n{done.stderr[-3000:]}")
+    secs, n = _timed_steps(out / "log.jsonl", warmup)
+    return n / secs
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", default="a3d3ad8", help="commit whose code is the baseline")
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS))
+    ap.add_argument("--steps", type=int, default=8, help="timed steps per run")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed first steps per run")
+    ap.add_argument("--rounds", type=int, default=3, help="baseline / current pairs per config")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--data", type=Path, default=ROOT / "data/synth_train")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_stage2.json")
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="online3d-stage2-"))
+    base_tree = work / "baseline"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet",
+                    str(base_tree), args.baseline], check=True)  # fmt: skip
+    rows = []
+    try:
+        for cfg_rel in args.configs:
+            cfg_path = ROOT / cfg_rel
+            init = ROOT / json.loads(cfg_path.read_text())["train"]["init_from"]
+            variants = {
+                "baseline": (base_tree / "src", base_tree / cfg_rel),
+                "current": (ROOT / "src", cfg_path),
+            }
+            rates: dict[str, list[float]] = {k: [] for k in variants}
+            for r in range(args.rounds):
+                for name, (src, cfg) in variants.items():
+                    rate = _run_once(src, cfg, args.warmup + args.steps, init, args.data, work,
+                                     args.warmup, args.threads)  # fmt: skip
+                    rates[name].append(rate)
+                    print(f"{Path(cfg_rel).stem} round {r + 1} {name}: {rate:.3f} steps/s",
+                          flush=True)  # fmt: skip
+            ratios = [c / b for b, c in zip(rates["baseline"], rates["current"], strict=True)]
+            rows.append({
+                "config": cfg_rel,
+                "baseline_steps_per_s": rates["baseline"],
+                "current_steps_per_s": rates["current"],
+                "ratio_per_round": ratios,
+                "speedup": statistics.median(ratios),
+                "speedup_min": min(ratios),
+                "speedup_max": max(ratios),
+            })  # fmt: skip
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base_tree)],
+                       check=False)  # fmt: skip
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"\n{'config':44s} {'baseline it/s':>14s} {'current it/s':>13s} {'speed-up':>9s}")
+    for row in rows:
+        b = statistics.median(row["baseline_steps_per_s"])
+        c = statistics.median(row["current_steps_per_s"])
+        print(f"{row['config']:44s} {b:14.3f} {c:13.3f} {row['speedup']:8.2f}x "
+              f"({row['speedup_min']:.2f}-{row['speedup_max']:.2f})")  # fmt: skip
+    atomic_write_json(args.out, {
+        "benchmark": "stage2_speed",
+        "baseline_commit": subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
+            text=True, check=True).stdout.strip(),
+        "steps": args.steps, "warmup": args.warmup, "rounds": args.rounds,
+        "threads": args.threads, "rows": rows,
+        "provenance": provenance([], args.data, command=sys.argv),
+    })  # fmt: skip
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
