@@ -216,3 +216,26 @@ def test_two_threads_bitwise_deterministic():
         for _ in range(2)
     }
     assert len(outs) == 1 and len(next(iter(outs))) == 64
+
+
+def test_chunked_gather_equals_one_block(monkeypatch):
+    """The memory-bounded path (many chunks of output rows) computes the same values and
+    gradients as one gathered block."""
+    import online3d.sparse.conv as conv
+
+    idx = random_sites(150, 8, 3)
+    layer = SubMConv3d(4, 6, 3).double()
+    f0 = torch.randn(len(idx), 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+
+    def run():
+        f = f0.clone().requires_grad_(True)
+        layer.zero_grad()
+        y = layer(SparseConvTensor(f, idx, [8] * 3, 2))
+        y.features.square().sum().backward()
+        return y.features.detach(), f.grad, layer.weight.grad.clone()
+
+    whole = run()
+    monkeypatch.setattr(conv, "_GATHER_BUDGET", 4 * 27 * 7)  # 7 rows per chunk
+    chunked = run()
+    for a, b in zip(whole, chunked, strict=True):
+        assert torch.allclose(a, b, atol=1e-12)

@@ -66,8 +66,7 @@ def kernel_tables(
         ``scatter (num_in, K)`` int64: output row fed by each input at each offset; a missing
         entry holds ``num_in`` (resp. ``num_out``), the row of an appended zero.
     """
-    kvol = pairs.shape[1]
-    counts = pair_num.tolist()
+    kvol, width = pairs.shape[1], pairs.shape[2]
     src_row, dst_row = (1, 0) if inverse else (0, 1)
     gather = torch.full((num_out, kvol), num_in, dtype=torch.int64)
     scatter = torch.full((num_in, kvol), num_out, dtype=torch.int64)
@@ -75,17 +74,15 @@ def kernel_tables(
         ids = torch.arange(num_in, dtype=torch.int64)
         gather[:, kvol // 2] = ids
         scatter[:, kvol // 2] = ids
-    for k in range(kvol):
-        n = counts[k]
-        if n == 0:
-            continue
-        src = pairs[src_row, k, :n].long()
-        dst = pairs[dst_row, k, :n].long()
-        gather[dst, k] = src
-        scatter[src, k] = dst
-        if subm:  # the mirrored offset, stored implicitly
-            gather[src, kvol - 1 - k] = dst
-            scatter[dst, kvol - 1 - k] = src
+    valid = torch.arange(width).view(1, -1) < pair_num.view(-1, 1).long()  # (K, P)
+    k = torch.arange(kvol).view(-1, 1).expand(-1, width)[valid]
+    src = pairs[src_row][valid].long()
+    dst = pairs[dst_row][valid].long()
+    gather[dst, k] = src
+    scatter[src, k] = dst
+    if subm:  # the mirrored offset K-1-k, stored implicitly
+        gather[src, kvol - 1 - k] = dst
+        scatter[dst, kvol - 1 - k] = src
     return gather, scatter
 
 
