@@ -2,8 +2,10 @@
 
 For each stage-2 config (default: the shipped semantic and detection adapter recipes) it
 trains a few steps with the baseline commit's code (checked out into a temporary git
-worktree) and with this checkout's code, alternating baseline / current for ``--rounds``
-rounds so that both see the same machine load. Each run is a fresh process that starts from
+worktree), with this checkout's code in one process, and with this checkout's code under
+``torchrun`` in ``--procs`` processes that share the same threads (each takes its share of
+the batch; :mod:`online3d.train.distributed`), one after the other in each of ``--rounds``
+rounds so that all see the same machine load. Each run is a fresh process that starts from
 the same single-view run and reads the same clips (steps are seeded by their index); the
 first ``--warmup`` steps are not timed. Timing comes from the run's own ``log.jsonl``
 (``log_every = 1``: cumulative steps per second after each step), which both versions write.
@@ -39,7 +41,7 @@ CONFIGS = (
 )
 
 RUNNER = r"""
-import json, sys
+import sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
 from online3d.config import load_experiment, replace
@@ -68,13 +70,20 @@ def _timed_steps(log: Path, warmup: int) -> tuple[float, int]:
 
 
 def _run_once(src: Path, config: Path, steps: int, init: Path, data: Path, work: Path,
-              warmup: int, threads: int) -> float:  # fmt: skip
+              warmup: int, threads: int, procs: int = 1) -> float:  # fmt: skip
+    """Steps per second of one run; ``procs`` > 1 runs it under torchrun with that many
+    processes sharing the ``threads``."""
     out = work / "run"
     shutil.rmtree(out, ignore_errors=True)
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(src))
+    env = dict(os.environ, OMP_NUM_THREADS=str(max(1, threads // procs)), PYTHONPATH=str(src))
+    runner = work / "runner.py"
+    runner.write_text(RUNNER)
+    launch = [sys.executable, str(runner)]
+    if procs > 1:
+        launch = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                  f"--nproc_per_node={procs}", str(runner)]  # fmt: skip
     done = subprocess.run(
-        [sys.executable, "-c", RUNNER, str(src), str(config), str(steps), str(out), str(init),
-         str(data)],
+        [*launch, str(src), str(config), str(steps), str(out), str(init), str(data)],
         capture_output=True, text=True, env=env,
     )  # fmt: skip
     if done.returncode != 0:
@@ -90,7 +99,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=8, help="timed steps per run")
     ap.add_argument("--warmup", type=int, default=2, help="untimed first steps per run")
     ap.add_argument("--rounds", type=int, default=3, help="baseline / current pairs per config")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="threads of a run (all processes)")
+    ap.add_argument("--procs", type=int, default=2, help="processes of the torchrun variant")
     ap.add_argument("--data", type=Path, default=ROOT / "data/synth_train")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_stage2.json")
     args = ap.parse_args()
@@ -104,44 +114,43 @@ def main() -> int:
             cfg_path = ROOT / cfg_rel
             init = ROOT / json.loads(cfg_path.read_text())["train"]["init_from"]
             variants = {
-                "baseline": (base_tree / "src", base_tree / cfg_rel),
-                "current": (ROOT / "src", cfg_path),
+                "baseline": (base_tree / "src", base_tree / cfg_rel, 1),
+                "current": (ROOT / "src", cfg_path, 1),
+                f"current, {args.procs} processes": (ROOT / "src", cfg_path, args.procs),
             }
             rates: dict[str, list[float]] = {k: [] for k in variants}
             for r in range(args.rounds):
-                for name, (src, cfg) in variants.items():
+                for name, (src, cfg, procs) in variants.items():
                     rate = _run_once(src, cfg, args.warmup + args.steps, init, args.data, work,
-                                     args.warmup, args.threads)  # fmt: skip
+                                     args.warmup, args.threads, procs)  # fmt: skip
                     rates[name].append(rate)
                     print(f"{Path(cfg_rel).stem} round {r + 1} {name}: {rate:.3f} steps/s",
                           flush=True)  # fmt: skip
-            ratios = [c / b for b, c in zip(rates["baseline"], rates["current"], strict=True)]
-            rows.append({
-                "config": cfg_rel,
-                "baseline_steps_per_s": rates["baseline"],
-                "current_steps_per_s": rates["current"],
-                "ratio_per_round": ratios,
-                "speedup": statistics.median(ratios),
-                "speedup_min": min(ratios),
-                "speedup_max": max(ratios),
-            })  # fmt: skip
+            row: dict = {"config": cfg_rel, "steps_per_s": rates, "speedup": {}}
+            for name in list(variants)[1:]:
+                ratios = [c / b for b, c in zip(rates["baseline"], rates[name], strict=True)]
+                row["speedup"][name] = {
+                    "per_round": ratios, "median": statistics.median(ratios),
+                    "min": min(ratios), "max": max(ratios),
+                }  # fmt: skip
+            rows.append(row)
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base_tree)],
                        check=False)  # fmt: skip
         shutil.rmtree(work, ignore_errors=True)
-    print(f"\n{'config':44s} {'baseline it/s':>14s} {'current it/s':>13s} {'speed-up':>9s}")
+    print(f"\n{'config':44s} {'variant':22s} {'steps/s':>8s} {'speed-up (range)':>18s}")
     for row in rows:
-        b = statistics.median(row["baseline_steps_per_s"])
-        c = statistics.median(row["current_steps_per_s"])
-        print(f"{row['config']:44s} {b:14.3f} {c:13.3f} {row['speedup']:8.2f}x "
-              f"({row['speedup_min']:.2f}-{row['speedup_max']:.2f})")  # fmt: skip
+        for name, rates in row["steps_per_s"].items():
+            sp = row["speedup"].get(name)
+            ratio = "" if sp is None else f"{sp['median']:.2f}x ({sp['min']:.2f}-{sp['max']:.2f})"
+            print(f"{row['config']:44s} {name:22s} {statistics.median(rates):8.3f} {ratio:>18s}")
     atomic_write_json(args.out, {
         "benchmark": "stage2_speed",
         "baseline_commit": subprocess.run(
             ["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
             text=True, check=True).stdout.strip(),
         "steps": args.steps, "warmup": args.warmup, "rounds": args.rounds,
-        "threads": args.threads, "rows": rows,
+        "threads": args.threads, "procs": args.procs, "rows": rows,
         "provenance": provenance([], args.data, command=sys.argv),
     })  # fmt: skip
     print(f"wrote {args.out}")

@@ -70,6 +70,10 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
         help="a row: NAME:KIND=RUN_DIR, KIND one of offline, sv, online (repeat)",
     )
     p.add_argument("--points", type=int, default=20000, help="points per frame")
+    p.add_argument(
+        "--columns", nargs="+", default=None, metavar="COLUMN",
+        help="only these settings, e.g. --columns '1 seq' 'len 10' (default: all six)",
+    )  # fmt: skip
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
     p.add_argument("--out", default=None, help="default benchmarks/results/online_<task>")

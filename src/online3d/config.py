@@ -194,6 +194,8 @@ class TrainConfig:
             zero-initialised adapters must move further than the pre-trained weights).
         adapters_only: stage 2 trains the adapters alone; every pre-trained module stays
             fixed and in eval mode (the single-view model is kept exactly).
+        snapshot_steps: after each of these steps, keep a loadable copy of the run (config
+            and weights) in ``<run>/snapshots/step_NNNNNN`` (learning curves from one run).
     """
 
     stage: int = 1
@@ -217,6 +219,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     eval_scenes: int | None = None
     num_threads: int = 2
+    snapshot_steps: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

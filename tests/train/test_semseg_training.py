@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -16,6 +19,7 @@ from online3d.config import (
     ImageNetConfig,
     SegmenterConfig,
     TrainConfig,
+    save_experiment,
 )
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene, generate_dataset
@@ -101,7 +105,8 @@ def test_resume_continues_exactly(data_root, tmp_path):
 def test_stage2_from_stage1_freezes_image_and_trains_adapters(data_root, tmp_path):
     sv = tmp_path / "sv"
     train_semseg(experiment(data_root, "sv", steps=2), sv, progress=False)
-    cfg = experiment(data_root, "online", stage=2, steps=3, scheduler="step", init_from=str(sv))
+    cfg = experiment(data_root, "online", stage=2, steps=3, scheduler="step", init_from=str(sv),
+                     snapshot_steps=(2,))  # fmt: skip
     cfg = ExperimentConfig(name=cfg.name, model=SegmenterConfig(
         voxel_size=MODEL.voxel_size, image=MODEL.image, point=POINT,
         adapters=AdapterConfig(max_voxels=5000)), data=cfg.data, train=cfg.train)  # fmt: skip
@@ -118,6 +123,13 @@ def test_stage2_from_stage1_freezes_image_and_trains_adapters(data_root, tmp_pat
     adapter_gain = [k for k in after if k.startswith("adapters.") and "merge_bn.weight" in k]
     assert adapter_gain and any(after[k].abs().sum() > 0 for k in adapter_gain)
     assert all(torch.isfinite(torch.tensor(r[2])) for r in losses_of(online))
+    # the snapshot after step 2 is a loadable run, one optimiser step behind the final weights
+    snap = online / "snapshots" / "step_000002"
+    assert sorted(p.name for p in (online / "snapshots").iterdir()) == ["step_000002"]
+    model, _ = load_segmenter(snap)
+    assert model.online
+    kept = load_file(str(snap / "model.safetensors"))
+    assert any(not torch.equal(kept[k], after[k]) for k in adapter_gain)
     with pytest.raises(ValueError, match="adapters_only"):
         load_segmenter(online, single_view=True)
 
@@ -163,3 +175,28 @@ def test_stage2_adapters_only_keeps_the_single_view_model_exactly(data_root, tmp
     bad = experiment(data_root, "bad", stage=1, steps=1, adapters_only=True)
     with pytest.raises(ValueError, match="adapters_only"):
         train_semseg(bad, tmp_path / "bad", progress=False)
+
+
+def test_torchrun_stage2_over_two_processes(data_root, tmp_path):
+    sv = tmp_path / "sv"
+    train_semseg(experiment(data_root, "sv", steps=2), sv, progress=False)
+    cfg = experiment(data_root, "online2", stage=2, steps=3, scheduler="step",
+                     init_from=str(sv), snapshot_steps=(2,), num_threads=2)  # fmt: skip
+    cfg = ExperimentConfig(name=cfg.name, model=SegmenterConfig(
+        voxel_size=MODEL.voxel_size, image=MODEL.image, point=POINT,
+        adapters=AdapterConfig(max_voxels=5000)), data=cfg.data, train=cfg.train)  # fmt: skip
+    save_experiment(cfg, tmp_path / "online2.json")
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "online3d", "train", str(tmp_path / "online2.json"), "--out", str(run),
+           "--quiet"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    steps = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3]  # rank 0 alone logs
+    assert (run / "snapshots" / "step_000002" / "model.safetensors").is_file()
+    w = load_file(str(run / "model.safetensors"))
+    gains = [k for k in w if k.startswith("adapters.") and "merge_bn.weight" in k]
+    assert gains and any(w[k].abs().sum() > 0 for k in gains)
+    assert all(torch.isfinite(v).all() for v in w.values())

@@ -53,6 +53,22 @@ SETTINGS: tuple[tuple[str, str, int], ...] = (
 )
 
 
+def select_settings(columns: Sequence[str] | None) -> tuple[tuple[str, str, int], ...]:
+    """The benchmark settings named in ``columns`` (all of :data:`SETTINGS` for None), in
+    the table's order.
+
+    Raises:
+        ValueError: a name that is not a column (the message lists them).
+    """
+    if not columns:
+        return SETTINGS
+    known = [s[0] for s in SETTINGS]
+    unknown = [c for c in columns if c not in known]
+    if unknown:
+        raise ValueError(f"benchmark columns {unknown} unknown; the columns are {known}")
+    return tuple(s for s in SETTINGS if s[0] in columns)
+
+
 @dataclass
 class Method:
     """A benchmark row.
@@ -121,6 +137,7 @@ def run_benchmark(
     progress: bool = True,
     fusion_voxel: float = 0.02,
     command: Sequence[str] | None = None,
+    columns: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Every method on every setting; returns metrics per (method, setting).
 
@@ -128,7 +145,9 @@ def run_benchmark(
         preprocess: the table's sampling: every row uses its ``num_points``; the rest (image
             size, depth range) comes from each run's ``data.test`` (:func:`method_preprocess`).
         command: the command line recorded in each row's provenance (default ``sys.argv``).
+        columns: only these settings (:func:`select_settings`; default all six).
     """
+    settings = select_settings(columns)
     scenes = list_scenes(data_root, max_scenes)
     models = {}
     pres: dict[str, PreprocessConfig] = {}
@@ -139,7 +158,7 @@ def run_benchmark(
         models[m.name] = model
         pres[m.name] = method_preprocess(cfg, preprocess)
     num_classes = next(iter(models.values())).num_classes
-    cms = {(m.name, s[0]): ConfusionMatrix(num_classes) for m in methods for s in SETTINGS}
+    cms = {(m.name, s[0]): ConfusionMatrix(num_classes) for m in methods for s in settings}
     t0 = time.perf_counter()
     total = len(scenes) * len(methods)
     bar = tqdm(total=total, desc="benchmark", disable=not progress)
@@ -155,7 +174,7 @@ def run_benchmark(
                     cached = [
                         model(collate([f]).to(device)).logits.softmax(1).cpu() for f in inputs
                     ]
-            for label, mode, value in SETTINGS:
+            for label, mode, value in settings:
                 for seq in split_sequences(len(inputs), mode, value):
                     part = [inputs[i] for i in seq]
                     if m.kind == "offline":
@@ -174,11 +193,11 @@ def run_benchmark(
         "data": str(data_root),
         "scenes": [s.name for s in scenes],
         "num_points": preprocess.num_points,
-        "columns": [s[0] for s in SETTINGS],
+        "columns": [s[0] for s in settings],
         "methods": method_rows(methods, pres, data_root, command),
         "seconds": time.perf_counter() - t0,
         "results": {
-            m.name: {s[0]: cms[(m.name, s[0])].to_dict(names) for s in SETTINGS} for m in methods
+            m.name: {s[0]: cms[(m.name, s[0])].to_dict(names) for s in settings} for m in methods
         },
     }
     return out
@@ -306,7 +325,8 @@ def run_benchmark_command(args: Any) -> int:
     earlier, digest = read_for_append(out) if args.append else (None, None)
     result = run_benchmark(methods, args.data, pre, args.max_scenes, args.keyframe_interval,
                            args.device, progress=not args.quiet,
-                           command=getattr(args, "command_line", None))  # fmt: skip
+                           command=getattr(args, "command_line", None),
+                           columns=getattr(args, "columns", None))  # fmt: skip
     if earlier is not None:
         result = merge_results(earlier, result, str(out.with_suffix(".json")))
     table = format_benchmark(result)

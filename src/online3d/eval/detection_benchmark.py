@@ -26,7 +26,6 @@ from online3d.data.dataset import list_scenes, load_scene_boxes
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.benchmark import (
-    SETTINGS,
     Method,
     merge_results,
     method_preprocess,
@@ -34,6 +33,7 @@ from online3d.eval.benchmark import (
     parse_methods,
     read_for_append,
     save_result,
+    select_settings,
 )
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import (
@@ -82,6 +82,7 @@ def run_detection_benchmark(
     score_threshold: float = 0.01,
     label_map: str | None = None,
     command: Sequence[str] | None = None,
+    columns: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Every method on every setting of :data:`online3d.eval.benchmark.SETTINGS`.
 
@@ -94,6 +95,7 @@ def run_detection_benchmark(
             first method's ``data.min_box_points``).
         score_threshold: per-frame box decoding threshold.
         command: the command line recorded in each row's provenance (default ``sys.argv``).
+        columns: only these settings (:func:`~online3d.eval.benchmark.select_settings`).
 
     Returns:
         ``{"task": "detection", "columns", "methods", "scenes", "results": {method: {setting:
@@ -101,12 +103,13 @@ def run_detection_benchmark(
     """
     if not methods:
         raise ValueError("run_detection_benchmark: no methods")
+    settings = select_settings(columns)
     scenes = list_scenes(data_root, max_scenes)
     models, cfg_points, pres = _load_models(methods, device, preprocess)
     min_pts = cfg_points if min_box_points is None else min_box_points
     num_classes = next(iter(models.values())).num_classes
-    evs = {(m.name, s[0]): DetectionEvaluator(num_classes) for m in methods for s in SETTINGS}
-    sequences = {s[0]: 0 for s in SETTINGS}
+    evs = {(m.name, s[0]): DetectionEvaluator(num_classes) for m in methods for s in settings}
+    sequences = {s[0]: 0 for s in settings}
     t0 = time.perf_counter()
     bar = tqdm(total=len(scenes) * len(methods), desc="benchmark", disable=not progress)
     for scene in scenes:
@@ -116,7 +119,7 @@ def run_detection_benchmark(
         n_frames = len(next(iter(per_pre.values())))
         boxes = load_scene_boxes(scene, label_map)
         splits = {label: split_sequences(n_frames, mode, value)
-                  for label, mode, value in SETTINGS}  # fmt: skip
+                  for label, mode, value in settings}  # fmt: skip
         for label, seqs in splits.items():
             sequences[label] += len(seqs)
         for m in methods:
@@ -150,12 +153,12 @@ def run_detection_benchmark(
         "num_points": preprocess.num_points,
         "min_box_points": min_pts,
         "classes": list(SCANNET18[:num_classes]),
-        "columns": [s[0] for s in SETTINGS],
+        "columns": [s[0] for s in settings],
         "sequences": sequences,
         "methods": method_rows(methods, pres, data_root, command),
         "seconds": time.perf_counter() - t0,
         "results": {
-            m.name: {s[0]: evs[(m.name, s[0])].compute() for s in SETTINGS} for m in methods
+            m.name: {s[0]: evs[(m.name, s[0])].compute() for s in settings} for m in methods
         },
     }
 
@@ -199,7 +202,8 @@ def run_detection_benchmark_command(args: Any) -> int:
     result = run_detection_benchmark(methods, args.data, pre, args.max_scenes,
                                      args.keyframe_interval, args.device,
                                      progress=not args.quiet,
-                                     command=getattr(args, "command_line", None))  # fmt: skip
+                                     command=getattr(args, "command_line", None),
+                                     columns=getattr(args, "columns", None))  # fmt: skip
     if earlier is not None:
         result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
     table = format_detection_benchmark(result)

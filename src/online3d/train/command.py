@@ -6,19 +6,16 @@ from pathlib import Path
 from typing import Any
 
 from online3d.config import load_experiment
+from online3d.train.distributed import init_distributed
 
 
 def run_train_command(args: Any) -> int:
     config = load_experiment(args.config)
     run_dir = Path(args.out) if args.out else Path("runs") / config.name
-    if run_dir.exists() and any(run_dir.iterdir()) and not args.resume and not args.overwrite:
-        raise SystemExit(
-            f"online3d train: {run_dir} already holds a run; pass --resume to continue it, "
-            "--overwrite to start again, or --out for another folder"
-        )
-    if args.overwrite and not args.resume:
-        for name in ("train_state.pt", "log.jsonl", "class_weights.json"):
-            (run_dir / name).unlink(missing_ok=True)
+    ctx = init_distributed()  # under torchrun: only rank 0 checks and cleans the folder
+    if ctx.is_main:
+        _prepare_run_dir(run_dir, args)
+    ctx.barrier()
     if config.task == "semseg":
         from online3d.train.semseg import train_semseg
 
@@ -31,5 +28,17 @@ def run_train_command(args: Any) -> int:
         raise SystemExit(
             f"online3d train: task {config.task!r} unknown (expected semseg or detection)"
         )
-    print(f"{config.name}: checkpoint in {run_dir} ({summary['phases']})")
+    if ctx.is_main:
+        print(f"{config.name}: checkpoint in {run_dir} ({summary['phases']})")
     return 0
+
+
+def _prepare_run_dir(run_dir: Path, args: Any) -> None:
+    if run_dir.exists() and any(run_dir.iterdir()) and not args.resume and not args.overwrite:
+        raise SystemExit(
+            f"online3d train: {run_dir} already holds a run; pass --resume to continue it, "
+            "--overwrite to start again, or --out for another folder"
+        )
+    if args.overwrite and not args.resume:
+        for name in ("train_state.pt", "log.jsonl", "class_weights.json"):
+            (run_dir / name).unlink(missing_ok=True)

@@ -10,6 +10,7 @@ with ``torch.load(weights_only=True)`` (:func:`online3d.train.checkpoint.load_tr
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +26,7 @@ from online3d.train.checkpoint import (
     restore_rng_state,
     save_run,
 )
+from online3d.train.distributed import context
 
 StepLoss = Callable[[int], tuple[torch.Tensor, dict[str, float]]]
 
@@ -108,6 +110,7 @@ def run_loop(
         summary dict (last loss, steps done, seconds).
     """
     cfg = config.train
+    ctx = context()
     total = cfg.steps if total_steps is None else total_steps
     opt, sched = make_optimizer(params, cfg, total - first_step)
     flat = [p for g in opt.param_groups for p in g["params"]]
@@ -131,13 +134,15 @@ def run_loop(
     log_path = run_dir / "log.jsonl"
     bar = tqdm(
         total=total - first_step, initial=step - first_step, desc=f"{config.name}:{phase}",
-        disable=not progress, dynamic_ncols=True, unit="it",
+        disable=not progress or not ctx.is_main, dynamic_ncols=True, unit="it",
     )  # fmt: skip
     t0 = time.perf_counter()
     done = 0
     last: dict[str, float] = {}
 
     def checkpoint(finished: bool) -> None:
+        if not ctx.is_main:
+            return
         pd = phases_done + [phase] if finished else phases_done
         save_run(
             run_dir,
@@ -156,31 +161,35 @@ def run_loop(
     model.train()
     while step < total:
         loss, logs = step_loss(step)
-        if not torch.isfinite(loss):
+        loss_value = ctx.mean(float(loss.detach()))  # every rank sees the same number
+        if not math.isfinite(loss_value):
             bar.close()
             raise FloatingPointError(
-                f"{config.name}: loss is {loss.item()} at step {step}; lower train.lr or check "
+                f"{config.name}: loss is {loss_value} at step {step}; lower train.lr or check "
                 "the data (the last checkpoint is kept)"
             )
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        ctx.average_gradients(flat)
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(flat, cfg.grad_clip)
         opt.step()
         sched.step()
         step += 1
         done += 1
-        last = {"loss": float(loss.item()), **logs}
+        last = {"loss": loss_value, **logs}
         rate = done / max(time.perf_counter() - t0, 1e-9)
         bar.set_postfix(loss=f"{last['loss']:.3f}", its=f"{rate:.2f}")
         bar.update(1)
-        if step % cfg.log_every == 0 or step == total:
+        if ctx.is_main and (step % cfg.log_every == 0 or step == total):
             entry = {
                 "phase": phase, "step": step, "lr": sched.get_last_lr()[0],
                 "it_per_s": rate, **last,
             }  # fmt: skip
             with log_path.open("a") as f:
                 f.write(json.dumps(entry) + "\n")
+        if step in cfg.snapshot_steps and ctx.is_main:
+            save_run(run_dir / "snapshots" / f"step_{step:06d}", model, config)
         if step % cfg.checkpoint_every == 0 and step < total:
             checkpoint(False)
         if stop_after is not None and done >= stop_after and step < total:

@@ -29,6 +29,7 @@ from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import sample_image_features
 from online3d.train.augment import augment, scene_crop
 from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
+from online3d.train.distributed import init_distributed
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 
@@ -83,7 +84,14 @@ def train_semseg(
 ) -> dict[str, Any]:
     """Train a semantic segmenter as ``config`` says; write checkpoints into ``run_dir``."""
     tc, dc = config.train, config.data
-    torch.set_num_threads(tc.num_threads)
+    ctx = init_distributed()
+    if ctx.active and tc.stage != 2:
+        raise ValueError(
+            f"{config.name}: training over several processes supports stage 2 (clips) so far; "
+            "run stage 0 / 1 in one process"
+        )
+    ctx.check_batch(tc.batch_size, config.name)
+    torch.set_num_threads(ctx.threads(tc.num_threads))
     torch.manual_seed(tc.seed)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -109,9 +117,11 @@ def train_semseg(
         weights = torch.tensor(json.loads(weights_path.read_text())["weights"])
     else:
         weights = class_weights(frames, config.model.num_classes)
-        atomic_write_json(
-            weights_path, {"classes": list(SCANNET20), "weights": weights.tolist()}, indent=None
-        )
+        if ctx.is_main:
+            atomic_write_json(
+                weights_path, {"classes": list(SCANNET20), "weights": weights.tolist()},
+                indent=None,
+            )  # fmt: skip
     if not tc.class_weights:
         weights = torch.ones_like(weights)
 
@@ -184,9 +194,11 @@ def train_semseg(
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
-            rng = np.random.default_rng([tc.seed, 3, step])
-            picks = rng.choice(len(clips), tc.batch_size)
-            per_clip = [augment(load_frames(clips.refs(int(i)), rng), rng) for i in picks]
+            picks = np.random.default_rng([tc.seed, 3, step]).choice(len(clips), tc.batch_size)
+            per_clip = []
+            for j, i in ctx.shard(list(enumerate(picks))):  # this process's clips
+                rng = np.random.default_rng([tc.seed, 3, step, j])  # clip j's own draws
+                per_clip.append(augment(load_frames(clips.refs(int(i)), rng), rng))
             state = model.new_state()
             total = torch.zeros(())
             for t in range(dc.clip_length):

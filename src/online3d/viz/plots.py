@@ -112,3 +112,39 @@ def plot_latency(results: dict, path: str | Path, title: str | None = None) -> P
     ax.legend(fontsize=8)
     fig.tight_layout()
     return _save_figure(fig, path)
+
+
+def plot_learning_curve(curve: dict, path: str | Path, title: str | None = None) -> Path:
+    """Validation metric against training steps, one line per column, baselines dashed.
+
+    Args:
+        curve: ``{"steps": [s, ...], "rows": {column: [value per step]}, "metric": "mAP",
+            "baselines": {label: {column: value}}}`` (``baselines`` optional: e.g. the
+            single-view model, drawn as a dashed line per column in the same colour).
+        path: output PNG.
+    """
+    from matplotlib.figure import Figure
+
+    if not isinstance(curve, dict) or not {"steps", "rows"} <= curve.keys():
+        raise ValueError("plot_learning_curve: curve must be {'steps': [..], 'rows': {..}}")
+    steps = _check_series(curve["steps"], None, "steps", positive=True)
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    for k, (col, values) in enumerate(curve["rows"].items()):
+        ys = _check_series(values, len(steps), f"rows[{col!r}]")
+        colour = f"C{k}"
+        ax.plot(steps, ys, "o-", color=colour, label=f"{col}")
+        for base, per_col in (curve.get("baselines") or {}).items():
+            if col in per_col and per_col[col] is not None:
+                ax.axhline(float(per_col[col]), color=colour, ls="--", lw=1,
+                           label=f"{col}: {base}")  # fmt: skip
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(steps, [str(int(s)) for s in steps])
+    ax.set_xlabel("stage-2 steps")
+    ax.set_ylabel(curve.get("metric", ""))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save_figure(fig, path)

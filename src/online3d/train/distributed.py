@@ -1,0 +1,118 @@
+"""Data-parallel training over processes (``torchrun``), on CPU cores (gloo) or GPUs (nccl).
+
+``torchrun --nproc_per_node=N -m online3d train CONFIG`` starts N copies of the trainer with
+``RANK`` / ``WORLD_SIZE`` / ``LOCAL_WORLD_SIZE`` set. Every rank builds the same model from the
+same checkpoint and draws the same step plan from ``(seed, step)``; rank ``r`` runs the items
+``r, r + N, ...`` of the step's batch, and after the backward pass the gradients are averaged
+over the ranks (one flat all-reduce), so every rank takes the same optimiser step: the
+gradient of the mean of the ranks' losses. It differs from one process on the whole batch
+only in that each rank's loss is a mean over its own points and that batch-norm statistics in
+train mode are per rank (as with DDP without SyncBatchNorm). Only rank 0 writes logs and
+checkpoints.
+
+On a 2-core CPU two single-threaded ranks (batch 1 each) outrun one process with two threads
+on a batch of 2: the sparse layers are too small for a second thread to pay off, a second
+process runs a whole clip of its own (``benchmarks/bench_stage2.py``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TypeVar
+
+import torch
+import torch.distributed as dist
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """Where this process stands: ``rank`` of ``world`` processes (1 = not distributed)."""
+
+    rank: int = 0
+    world: int = 1
+    local_world: int = 1
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def shard(self, items: Sequence[T]) -> list[T]:
+        """This rank's share of a step's batch: items ``rank, rank + world, ...``."""
+        return list(items)[self.rank :: self.world]
+
+    def check_batch(self, batch_size: int, where: str) -> None:
+        """Raise unless ``batch_size`` splits evenly over the ranks."""
+        if batch_size % self.world:
+            raise ValueError(
+                f"{where}: train.batch_size {batch_size} does not divide over {self.world} "
+                f"processes; use a multiple of {self.world} or another --nproc_per_node"
+            )
+
+    def threads(self, requested: int) -> int:
+        """Intra-op threads per rank: the requested count shared by the ranks of a node."""
+        return max(1, requested // self.local_world)
+
+    def average_gradients(self, params: Sequence[torch.nn.Parameter]) -> None:
+        """Replace every gradient by its mean over the ranks (one flat all-reduce)."""
+        if not self.active:
+            return
+        with_grad = [p for p in params if p.grad is not None]
+        missing = [p for p in params if p.grad is None]
+        for p in missing:  # a parameter unused on this rank still takes part in the mean
+            p.grad = torch.zeros_like(p)
+        with_grad += missing
+        flat = torch.cat([p.grad.reshape(-1) for p in with_grad])
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for p in with_grad:
+            n = p.grad.numel()
+            p.grad.copy_(flat[offset : offset + n].view_as(p.grad))
+            offset += n
+
+    def mean(self, value: float) -> float:
+        """The mean of a number over the ranks (e.g. the logged loss)."""
+        if not self.active:
+            return value
+        t = torch.tensor([value], dtype=torch.float64)
+        dist.all_reduce(t)
+        return float(t.item()) / self.world
+
+    def barrier(self) -> None:
+        if self.active:
+            dist.barrier()
+
+
+_CONTEXT = DistContext()
+
+
+def init_distributed(device: str = "cpu") -> DistContext:
+    """Join the process group that ``torchrun`` describes in the environment (gloo on the
+    CPU, nccl on CUDA); without ``WORLD_SIZE`` > 1 nothing happens. Idempotent."""
+    global _CONTEXT
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        _CONTEXT = DistContext()
+        return _CONTEXT
+    if not dist.is_initialized():
+        backend = "nccl" if device.startswith("cuda") else "gloo"
+        dist.init_process_group(backend)
+    _CONTEXT = DistContext(
+        rank=dist.get_rank(),
+        world=dist.get_world_size(),
+        local_world=int(os.environ.get("LOCAL_WORLD_SIZE", str(dist.get_world_size()))),
+    )
+    return _CONTEXT
+
+
+def context() -> DistContext:
+    """The context of this process (set by :func:`init_distributed`)."""
+    return _CONTEXT
