@@ -205,7 +205,72 @@ def memory_scene_cap() -> str:
     return memory("bench_memory_scene_cap.json")
 
 
+def stage2_speed() -> str:
+    d = _load("bench_stage2.json")
+    lines = [
+        f"Steps per second of stage-2 training (batch of {d.get('batch', 2)} clips of 8 "
+        f"keyframes), median of {d['rounds']} rounds of {d['steps']} timed steps each "
+        f"(after {d['warmup']} untimed), all {d['threads']} threads of this machine; the "
+        f"baseline is the code of commit `{d['baseline_commit'][:7]}`, run alternately with "
+        f"this code in the same session (`benchmarks/results/bench_stage2.json`):",
+        "",
+        "| config | variant | steps / s | speed-up (range over rounds) |",
+        "|---|---|---|---|",
+    ]
+    for row in d["rows"]:
+        for name, rates in row["steps_per_s"].items():
+            sp = row["speedup"].get(name)
+            ratio = (
+                "1" if sp is None else f"**{sp['median']:.2f}x** ({sp['min']:.2f}-{sp['max']:.2f})"
+            )
+            rate = sorted(rates)[len(rates) // 2]
+            lines.append(f"| `{Path(row['config']).stem}` | {name} | {rate:.3f} | {ratio} |")
+    return "\n".join(lines)
+
+
+def valset() -> str:
+    d = _load("valset_context.json")
+    t = d["thresholds"]
+    cols = ", ".join(f"{k} {v['sequences']}" for k, v in d["splits"].items())
+    return (
+        f"`{Path(d['provenance']['data']['path']).name}`: {d['scenes']} scenes, "
+        f"{d['objects']} objects, {min(d['keyframes'])}-{max(d['keyframes'])} keyframes per "
+        f"stream. Objects whose surface (5 cm voxels of the scene's ground truth) is covered to "
+        f"at least 50 / 70 / 90 %: in the best single frame "
+        f"{_pct(t['0.5']['single_frame'])} / {_pct(t['0.7']['single_frame'])} / "
+        f"{_pct(t['0.9']['single_frame'])} %, over the whole stream "
+        f"{_pct(t['0.5']['stream'])} / {_pct(t['0.7']['stream'])} / {_pct(t['0.9']['stream'])} "
+        f"% (mean coverage {d['mean_single_frame']:.2f} vs {d['mean_stream']:.2f}). Sequences "
+        f"per benchmark column: {cols} (`benchmarks/bench_valset.py` -> "
+        f"`benchmarks/results/valset_context.json`)."
+    )
+
+
+def curve_detection() -> str:
+    return _curve("curve_detection.json", "mAP@0.25")
+
+
+def _curve(path: str, metric: str) -> str:
+    d = _load(path)
+    cols = d["protocol"]["columns"]
+    lines = [
+        "| stage-2 steps | " + " | ".join(f"{metric} {c}" for c in cols) + " |",
+        "|---|" + "---|" * len(cols),
+        "| 0 (single-view) | "
+        + " | ".join(_pct(d["sv"]["metrics"][metric][c]) for c in cols)
+        + " |",
+    ]
+    for p in d["points"]:
+        lines.append(
+            f"| {p['step']} | " + " | ".join(_pct(p["metrics"][metric][c]) for c in cols) + " |"
+        )
+    return "\n".join(lines)
+
+
 RENDERERS: dict[str, Callable[[], str]] = {
+    "stage2_speed": stage2_speed,
+    "valset": valset,
+    "curve_detection": curve_detection,
     "memory_scene_cap": memory_scene_cap,
     "synth": synth,
     "setup_demo": setup_demo,

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from online3d.cli import main
-from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
+from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT, RESULTS_DIR, saved_benchmark
 
 REAL = Path(__file__).resolve().parent / "fixtures" / "slambook_dining"
 
@@ -44,6 +44,23 @@ def test_demo_scores_online_and_single_view(tmp_path):
         m = summary["methods"][name]
         assert 0.0 <= m["miou"] <= 1.0 and "map25" in m
     assert (out / "scene.png").is_file() and (out / "stream.rrd").is_file()
+    # beside the one scene, the saved benchmark rows of exactly these weights
+    saved = summary["saved_benchmark"]
+    assert set(saved) == {"semseg", "detection"}
+    for task, v in saved.items():
+        table = json.loads((RESULTS_DIR / f"online_{task}.json").read_text())
+        name, mean = v["online"]
+        assert "shipped" in name and v["scenes"] == len(table["scenes"])
+        metric = v["metric"]
+        assert mean == pytest.approx(
+            sum(table["results"][name][c][metric] for c in table["columns"]) / 6
+        )
+
+
+def test_saved_benchmark_needs_the_same_weights(tmp_path):
+    (tmp_path / "model.safetensors").write_bytes(b"other weights")
+    assert saved_benchmark(tmp_path, "semseg") is None
+    assert saved_benchmark(ONLINE_CHECKPOINT, "semseg") is not None
 
 
 def test_bad_arguments_say_what_is_wrong(tmp_path):

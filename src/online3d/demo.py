@@ -10,6 +10,7 @@ labelled scene beside the ground truth and a rerun recording (``.rrd``) of the s
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -223,6 +224,53 @@ def _print_summary(summary: dict[str, Any], out_dir: Path) -> None:
           f"{out_dir / 'summary.json'}")  # fmt: skip
 
 
+RESULTS_DIR = Path(__file__).resolve().parents[2] / "benchmarks" / "results"
+"""The saved benchmark tables of a clone of the repository (absent in an installed wheel)."""
+
+
+def saved_benchmark(checkpoint: str | Path | None, task: str) -> dict[str, Any] | None:
+    """The saved online-benchmark means of the run ``checkpoint`` and of the single-view row
+    of the same table: ``{"scenes", "columns", "metric", "online": (name, mean),
+    "single-view": (name, mean)}``, or None when no saved row has these weights.
+
+    A row matches by the SHA-256 of its weights (recorded in the row's provenance), so a
+    retrained checkpoint never borrows the figures of another one.
+    """
+    table = RESULTS_DIR / f"online_{task}.json"
+    if checkpoint is None or not table.is_file():
+        return None
+    weights = Path(checkpoint) / "model.safetensors"
+    if not weights.is_file():
+        return None
+    from online3d.eval.provenance import sha256_file
+
+    digest = sha256_file(weights)
+    d = json.loads(table.read_text())
+    metric = "mIoU" if task == "semseg" else "mAP@0.25"
+
+    def mean(name: str) -> float:
+        return float(np.mean([d["results"][name][c][metric] for c in d["columns"]]))
+
+    online = sv = None
+    for m in d["methods"]:
+        hashes = {h for r in m["provenance"]["runs"].values() for h in r["weights"].values()}
+        if m["kind"] == "online" and digest in hashes:
+            online = m["name"]
+        elif m["kind"] == "sv" and sv is None:
+            sv = m["name"]
+    if online is None or sv is None:
+        return None
+    return {"scenes": len(d["scenes"]), "columns": d["columns"], "metric": metric,
+            "online": (online, mean(online)), "single-view": (sv, mean(sv))}  # fmt: skip
+
+
+def _print_saved(saved: dict[str, Any]) -> None:
+    on, sv = saved["online"], saved["single-view"]
+    print(f"  saved benchmark, the same models on {saved['scenes']} validation scenes (mean of "
+          f"the {len(saved['columns'])} columns, {saved['metric']}): {on[0]} "
+          f"{100 * on[1]:.1f}, {sv[0]} {100 * sv[1]:.1f}")  # fmt: skip
+
+
 def run_demo_command(args: Any) -> int:
     from online3d.data.synth.generate import SynthConfig, SynthScene
 
@@ -267,6 +315,14 @@ def run_demo_command(args: Any) -> int:
     summary["provenance"] = provenance(
         runs, None, data_seeds={"synth_seed": args.seed, "synth_index": 0, "frames": args.frames}
     )
+    saved = {t: saved_benchmark(c, t) for t, c in
+             (("semseg", args.checkpoint), ("detection", det_online))}  # fmt: skip
+    summary["saved_benchmark"] = {t: v for t, v in saved.items() if v is not None}
     atomic_write_json(out / "summary.json", summary, indent=2)
     _print_summary(summary, out)
+    print("these figures are from this one scene; the numbers to trust are the benchmark's:")
+    for v in summary["saved_benchmark"].values():
+        _print_saved(v)
+    if not summary["saved_benchmark"]:
+        print("  (no saved benchmark row has these weights: see README, Online benchmark)")
     return 0

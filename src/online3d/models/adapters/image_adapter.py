@@ -19,6 +19,7 @@ from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
+from online3d.models.adapters.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 
@@ -131,9 +132,9 @@ class MemoryTo2DAdapter(nn.Module):
     def __init__(self, point_channels: int, out_channels: int) -> None:
         super().__init__()
         self.conv1 = SubMConv2d(point_channels, out_channels, 3, indice_key="p2d")
-        self.bn1 = nn.BatchNorm1d(out_channels)
+        self.bn1 = RowBatchNorm1d(out_channels)
         self.conv2 = SubMConv2d(out_channels, out_channels, 3, indice_key="p2d")
-        self.bn2 = nn.BatchNorm1d(out_channels)
+        self.bn2 = RowBatchNorm1d(out_channels)
         self.out_channels = out_channels
         self.zero_init()
 

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from online3d.models.adapters.memory import MERGE_RULES, PointMemory
+from online3d.models.adapters.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
 
@@ -26,11 +27,11 @@ class MemoryAggregation(nn.Module):
         super().__init__()
         c = channels
         self.local = SubMConv3d(c, c, 3, dilation=1)
-        self.local_bn = nn.BatchNorm1d(c)
+        self.local_bn = RowBatchNorm1d(c)
         self.wide = SubMConv3d(c, c, 3, dilation=3)
-        self.wide_bn = nn.BatchNorm1d(c)
+        self.wide_bn = RowBatchNorm1d(c)
         self.merge = nn.Linear(3 * c, c, bias=False)
-        self.merge_bn = nn.BatchNorm1d(c)
+        self.merge_bn = RowBatchNorm1d(c)
         self.zero_init()
 
     def zero_init(self) -> None:
