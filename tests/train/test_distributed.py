@@ -26,11 +26,13 @@ def _average_worker(rank: int, world: int, port: int, out: str) -> None:
                       WORLD_SIZE=str(world), LOCAL_WORLD_SIZE=str(world))  # fmt: skip
     ctx = init_distributed()
     p, q = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))
+    unused = torch.nn.Parameter(torch.zeros(1))  # no rank uses it: it keeps no gradient
     p.grad = torch.full((3,), float(rank + 1))
     if rank == 0:  # q is used on rank 0 only: rank 1 must still join the mean with zeros
         q.grad = torch.full((2,), 4.0)
-    ctx.average_gradients([p, q])
-    torch.save({"p": p.grad, "q": q.grad, "mean": ctx.mean(2.0 * rank)}, f"{out}/{rank}.pt")
+    ctx.average_gradients([p, unused, q])
+    torch.save({"p": p.grad, "q": q.grad, "unused": unused.grad, "mean": ctx.mean(2.0 * rank)},
+               f"{out}/{rank}.pt")  # fmt: skip
     dist.destroy_process_group()
 
 
@@ -40,6 +42,7 @@ def test_gradients_are_averaged_over_two_gloo_processes(tmp_path):
         got = torch.load(tmp_path / f"{rank}.pt")
         assert torch.equal(got["p"], torch.full((3,), 1.5))
         assert torch.equal(got["q"], torch.full((2,), 2.0))
+        assert got["unused"] is None
         assert got["mean"] == 1.0
 
 

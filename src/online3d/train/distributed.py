@@ -62,13 +62,18 @@ class DistContext:
 
     def average_gradients(self, params: Sequence[torch.nn.Parameter]) -> None:
         """Replace every gradient by its mean over the ranks (one flat all-reduce)."""
-        if not self.active:
+        if not self.active or not params:
             return
-        with_grad = [p for p in params if p.grad is not None]
-        missing = [p for p in params if p.grad is None]
-        for p in missing:  # a parameter unused on this rank still takes part in the mean
-            p.grad = torch.zeros_like(p)
-        with_grad += missing
+        # a parameter unused on this rank takes part in the mean with zeros, unless no rank
+        # used it (its gradient stays None, so the optimiser skips it as in one process)
+        used = torch.tensor([p.grad is not None for p in params], dtype=torch.int32)
+        dist.all_reduce(used)
+        with_grad = [p for p, u in zip(params, used.tolist(), strict=True) if u > 0]
+        for p in with_grad:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        if not with_grad:
+            return
         flat = torch.cat([p.grad.reshape(-1) for p in with_grad])
         dist.all_reduce(flat)
         flat /= self.world
