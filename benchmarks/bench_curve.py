@@ -3,8 +3,9 @@
 Evaluates every snapshot of a run (``train.snapshot_steps`` writes them to
 ``<run>/snapshots/step_NNNNNN``) and the run's final weights with the online benchmark on the
 chosen columns (default: whole streams and sequences of 10 keyframes), beside the
-single-view model it started from. Snapshots already in ``--out`` with the same weights
-(SHA-256) are not evaluated again, so a curve grows as a long run goes on.
+single-view model it started from (and any ``--reference`` online runs). Rows already in
+``--out`` with the same weights (SHA-256) are not evaluated again, so a curve grows as a long
+run goes on.
 
     .venv/bin/python benchmarks/bench_curve.py --task detection --run runs/det_curve \
         --sv runs/det_synth_sv --data data/synth_val   # -> benchmarks/results/curve_detection.json
@@ -60,6 +61,10 @@ def main() -> int:
     ap.add_argument("--task", choices=list(METRICS), required=True)
     ap.add_argument("--run", type=Path, required=True, help="stage-2 run folder")
     ap.add_argument("--sv", type=Path, required=True, help="the single-view run it started from")
+    ap.add_argument(
+        "--reference", action="append", default=[], metavar="NAME=RUN",
+        help="an online run drawn as a dashed line beside the curve (repeat)",
+    )  # fmt: skip
     ap.add_argument("--data", type=Path, default=ROOT / "data/synth_val")
     ap.add_argument("--columns", nargs="+", default=["1 seq", "len 10"])
     ap.add_argument("--points", type=int, default=20000)
@@ -69,7 +74,7 @@ def main() -> int:
     out = args.out or ROOT / f"benchmarks/results/curve_{args.task}.json"
     old = json.loads(out.read_text()) if out.is_file() else None
     protocol = {"task": args.task, "data": str(args.data), "points": args.points,
-                "columns": args.columns, "run": str(args.run), "sv": str(args.sv)}  # fmt: skip
+                "columns": args.columns, "run": str(args.run)}  # fmt: skip
     if old is not None and old.get("protocol") != protocol:
         raise SystemExit(f"{out} holds a curve measured differently ({old.get('protocol')}); "
                          "pass another --out")  # fmt: skip
@@ -80,47 +85,52 @@ def main() -> int:
         if step in done and done[step]["weights_sha256"] == digest:
             points.append(done[step])
         else:
-            todo.append((step, folder, digest))
-    sv_row = (old or {}).get("sv")
-    methods = [Method(f"step {s}", str(f), "online") for s, f in todo]
-    if sv_row is None or sv_row["weights_sha256"] != sha256_file(args.sv / WEIGHTS_NAME):
-        methods.insert(0, Method("single-view", str(args.sv), "sv"))
-        sv_row = None
-    if methods:
+            todo.append((f"step {step}", step, folder, digest, "online"))
+    wanted = {"single-view": (args.sv, "sv")}
+    for spec in args.reference:
+        name, sep, run = spec.partition("=")
+        if not sep or not name or not run:
+            raise SystemExit(f"--reference {spec!r}: expected NAME=RUN")
+        wanted[name] = (Path(run), "online")
+    baselines: dict = {}
+    for name, (run, kind) in wanted.items():
+        row = (old or {}).get("baselines", {}).get(name)
+        digest = sha256_file(run / WEIGHTS_NAME)
+        if row is not None and row["weights_sha256"] == digest and row["run"] == str(run):
+            baselines[name] = row
+        else:
+            todo.append((name, None, run, digest, kind))
+    if todo:
+        methods = [Method(name, str(folder), kind) for name, _, folder, _, kind in todo]
         res = evaluate(args.task, methods, args.data, args.points, args.columns, args.threads)
         by_name = {m["name"]: m for m in res["methods"]}
-        for step, folder, digest in todo:
-            name = f"step {step}"
-            points.append({
-                "step": step, "run": str(folder), "weights_sha256": digest,
+        for name, step, folder, digest, _ in todo:
+            row = {
+                "run": str(folder), "weights_sha256": digest,
                 "metrics": {k: {c: res["results"][name][c][k] for c in args.columns}
                             for k in METRICS[args.task]},
                 "provenance": by_name[name]["provenance"],
-            })  # fmt: skip
-        if sv_row is None:
-            sv_row = {
-                "weights_sha256": sha256_file(args.sv / WEIGHTS_NAME),
-                "metrics": {k: {c: res["results"]["single-view"][c][k] for c in args.columns}
-                            for k in METRICS[args.task]},
-                "provenance": by_name["single-view"]["provenance"],
             }  # fmt: skip
+            if step is None:
+                baselines[name] = row
+            else:
+                points.append({"step": step, **row})
     points.sort(key=lambda r: r["step"])
     metric = METRICS[args.task][0]
-    print(f"{'steps':>7s} " + " ".join(f"{c:>9s}" for c in args.columns) + f"   ({metric}, %)")
-    print(f"{'SV':>7s} " + " ".join(f"{100 * sv_row['metrics'][metric][c]:9.1f}"
-                                    for c in args.columns))  # fmt: skip
-    for p in points:
-        print(f"{p['step']:7d} " + " ".join(f"{100 * p['metrics'][metric][c]:9.1f}"
-                                            for c in args.columns))  # fmt: skip
+    print(f"{'':>24s} " + " ".join(f"{c:>9s}" for c in args.columns) + f"   ({metric}, %)")
+    rows = [(n, b) for n, b in baselines.items()] + [(f"step {p['step']}", p) for p in points]
+    for name, row in rows:
+        print(f"{name[:24]:>24s} " + " ".join(f"{100 * row['metrics'][metric][c]:9.1f}"
+                                              for c in args.columns))  # fmt: skip
     atomic_write_json(out, {"benchmark": "learning_curve", "protocol": protocol,
-                            "sv": sv_row, "points": points})  # fmt: skip
+                            "baselines": baselines, "points": points})  # fmt: skip
     plot_learning_curve(
         {
             "steps": [p["step"] for p in points],
             "rows": {c: [100 * p["metrics"][metric][c] for p in points] for c in args.columns},
             "metric": f"{metric} (%)",
-            "baselines": {"single-view": {c: 100 * sv_row["metrics"][metric][c]
-                                          for c in args.columns}},
+            "baselines": {n: {c: 100 * b["metrics"][metric][c] for c in args.columns}
+                          for n, b in baselines.items()},
         },
         out.with_suffix(".png"),
         title=f"{args.task}: {args.run.name} on {args.data.name}",

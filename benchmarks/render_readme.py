@@ -254,15 +254,18 @@ def _curve(path: str, metric: str) -> str:
     d = _load(path)
     cols = d["protocol"]["columns"]
     lines = [
-        "| stage-2 steps | " + " | ".join(f"{metric} {c}" for c in cols) + " |",
-        "|---|" + "---|" * len(cols),
-        "| 0 (single-view) | "
-        + " | ".join(_pct(d["sv"]["metrics"][metric][c]) for c in cols)
-        + " |",
+        "| model | stage-2 steps | " + " | ".join(f"{metric} {c}" for c in cols) + " |",
+        "|---|---|" + "---|" * len(cols),
     ]
+    for name, b in d["baselines"].items():
+        lines.append(f"| {name} | | " + " | ".join(_pct(b["metrics"][metric][c]) for c in cols)
+                     + " |")  # fmt: skip
+    run = Path(d["protocol"]["run"]).name
     for p in d["points"]:
         lines.append(
-            f"| {p['step']} | " + " | ".join(_pct(p["metrics"][metric][c]) for c in cols) + " |"
+            f"| `{run}` | {p['step']} | "
+            + " | ".join(_pct(p["metrics"][metric][c]) for c in cols)
+            + " |"
         )
     return "\n".join(lines)
 
