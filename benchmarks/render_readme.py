@@ -207,8 +207,11 @@ def memory_scene_cap() -> str:
 
 def stage2_speed() -> str:
     d = _load("bench_stage2.json")
+    cfgs = [json.loads((ROOT / r["config"]).read_text()) for r in d["rows"]]
+    batches = "/".join(sorted({str(c["train"]["batch_size"]) for c in cfgs}))
+    lengths = "/".join(sorted({str(c["data"]["clip_length"]) for c in cfgs}))
     lines = [
-        f"Steps per second of stage-2 training (batch of {d.get('batch', 2)} clips of 8 "
+        f"Steps per second of stage-2 training (batch of {batches} clips of {lengths} "
         f"keyframes), median of {d['rounds']} rounds of {d['steps']} timed steps each "
         f"(after {d['warmup']} untimed), all {d['threads']} threads of this machine; the "
         f"baseline is the code of commit `{d['baseline_commit'][:7]}`, run alternately with "

@@ -53,7 +53,7 @@ def test_demo_scores_online_and_single_view(tmp_path):
         assert "shipped" in name and v["scenes"] == len(table["scenes"])
         metric = v["metric"]
         assert mean == pytest.approx(
-            sum(table["results"][name][c][metric] for c in table["columns"]) / 6
+            sum(table["results"][name][c][metric] for c in table["columns"]) / len(table["columns"])
         )
 
 

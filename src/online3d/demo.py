@@ -26,7 +26,7 @@ from online3d.data.frame import Frame
 from online3d.data.preprocess import preprocess_frame
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import sequence_boxes
-from online3d.eval.provenance import provenance
+from online3d.eval.provenance import provenance, sha256_file
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import voxel_ground_truth
 from online3d.fileio import atomic_write_json
@@ -242,8 +242,6 @@ def saved_benchmark(checkpoint: str | Path | None, task: str) -> dict[str, Any] 
     weights = Path(checkpoint) / "model.safetensors"
     if not weights.is_file():
         return None
-    from online3d.eval.provenance import sha256_file
-
     digest = sha256_file(weights)
     d = json.loads(table.read_text())
     metric = "mIoU" if task == "semseg" else "mAP@0.25"

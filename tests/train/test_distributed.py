@@ -50,6 +50,13 @@ def test_shard_and_batch_check():
     ctx = DistContext(rank=1, world=2, local_world=2)
     assert ctx.shard([10, 11, 12, 13]) == [11, 13]
     assert ctx.threads(2) == 1 and DistContext().threads(2) == 2
+    # the ranks' clips of a step are the single process's, each with the same draws
+    whole = DistContext().step_clips(5, 7, 40, 4)
+    split = DistContext(0, 2, 2).step_clips(5, 7, 40, 4) + ctx.step_clips(5, 7, 40, 4)
+    order = [0, 2, 1, 3]
+    assert [c for c, _ in split] == [whole[k][0] for k in order]
+    for (_, a), k in zip(split, order, strict=True):
+        assert a.random() == whole[k][1].random()
     try:
         ctx.check_batch(3, "cfg")
     except ValueError as e:

@@ -158,39 +158,6 @@ class _TableConv(torch.autograd.Function):
         return grad_features, grad_weight, None, None
 
 
-def _gather_mm_scatter(
-    features: torch.Tensor,
-    weight: torch.Tensor,
-    pairs: torch.Tensor,
-    pair_num: torch.Tensor,
-    num_out: int,
-    subm: bool,
-    inverse: bool,
-    tables: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> torch.Tensor:
-    """Convolution over a kernel map.
-
-    Args:
-        features: (N_in, C_in) input features.
-        weight: (C_out, K, C_in) weights, K = kernel volume.
-        pairs: (2, K, P) int32 spconv pair table: row 0 input site, row 1 output site of the
-            *forward* layer.
-        pair_num: (K,) number of valid pairs per kernel offset.
-        num_out: number of output sites.
-        subm: spconv stores submanifold maps for the first half of the offsets only; the
-            centre is the identity and offset ``K-1-k`` is offset ``k`` with rows swapped.
-        inverse: use the map backwards (input row 1, output row 0), as an inverse conv.
-        tables: :func:`kernel_tables` of this map when already built (they are cached with
-            the kernel map and shared by the layers of one ``indice_key``).
-
-    Returns:
-        (num_out, C_out) output features.
-    """
-    if tables is None:
-        tables = kernel_tables(pairs, pair_num, features.shape[0], num_out, subm, inverse)
-    return _TableConv.apply(features, weight, *tables)
-
-
 def _cached_tables(
     datas: IndiceData | None,
     pairs: torch.Tensor,
@@ -212,7 +179,7 @@ def _cached_tables(
 
 
 class _CpuConvMixin:
-    """Replaces spconv's CPU compute with :func:`_gather_mm_scatter`; CUDA is untouched."""
+    """Replaces spconv's CPU compute with :class:`_TableConv`; CUDA is untouched."""
 
     def forward(self, input: SparseConvTensor) -> SparseConvTensor:  # noqa: A002
         if input.features.is_cuda:
@@ -299,9 +266,7 @@ def _cpu_conv_forward(m: spconv.SparseConvolution, x: SparseConvTensor) -> Spars
     tables = _cached_tables(
         datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
     )
-    out = _gather_mm_scatter(
-        features.contiguous(), weight, pairs, pair_num, num_out, m.subm, m.inverse, tables
-    )
+    out = _TableConv.apply(features.contiguous(), weight, *tables)
     if m.bias is not None:
         out = out + m.bias
     out_tensor = out_tensor.replace_feature(out)

@@ -44,7 +44,7 @@ from online3d.train.augment import (
     transform_frames,
 )
 from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
-from online3d.train.distributed import init_distributed
+from online3d.train.distributed import setup_training
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 
@@ -172,14 +172,7 @@ def train_detection(
     _check_config(config)
     tc, dc = config.train, config.data
     assert config.detector is not None
-    ctx = init_distributed()
-    if ctx.active and tc.stage != 2:
-        raise ValueError(
-            f"{config.name}: training over several processes supports stage 2 (clips) so far; "
-            "run stage 0 / 1 in one process"
-        )
-    ctx.check_batch(tc.batch_size, config.name)
-    torch.set_num_threads(ctx.threads(tc.num_threads))
+    ctx = setup_training(config)
     torch.manual_seed(tc.seed)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -251,11 +244,9 @@ def train_detection(
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
-            picks = np.random.default_rng([tc.seed, 3, step]).choice(len(clips), tc.batch_size)
             per_clip = []
-            for j, i in ctx.shard(list(enumerate(picks))):  # this process's clips
-                rng = np.random.default_rng([tc.seed, 3, step, j])  # clip j's own draws
-                loaded = [load(r, rng) for r in clips.refs(int(i))]
+            for i, rng in ctx.step_clips(tc.seed, step, len(clips), tc.batch_size):
+                loaded = [load(r, rng) for r in clips.refs(i)]
                 per_clip.append(augment_with_boxes([x[0] for x in loaded],
                                                    [x[1] for x in loaded], rng))  # fmt: skip
             state = model.new_state()

@@ -22,8 +22,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
+import numpy as np
 import torch
 import torch.distributed as dist
+
+from online3d.config import ExperimentConfig
 
 T = TypeVar("T")
 
@@ -47,6 +50,24 @@ class DistContext:
     def shard(self, items: Sequence[T]) -> list[T]:
         """This rank's share of a step's batch: items ``rank, rank + world, ...``."""
         return list(items)[self.rank :: self.world]
+
+    def step_clips(
+        self, seed: int, step: int, num_clips: int, batch_size: int
+    ) -> list[tuple[int, np.random.Generator]]:
+        """This process's clips of a stage-2 step and the generator each draws from.
+
+        The step's ``batch_size`` clips are chosen from ``(seed, step)`` (the same on every
+        rank); clip ``j`` of the batch draws its frames' sampling and augmentation from
+        ``(seed, step, j)``, so it is the same clip whichever rank runs it.
+
+        Returns:
+            ``[(clip index into the clip list, its generator), ...]`` for this rank.
+        """
+        picks = np.random.default_rng([seed, 3, step]).choice(num_clips, batch_size)
+        return [
+            (int(i), np.random.default_rng([seed, 3, step, j]))
+            for j, i in self.shard(list(enumerate(picks)))
+        ]
 
     def check_batch(self, batch_size: int, where: str) -> None:
         """Raise unless ``batch_size`` splits evenly over the ranks."""
@@ -116,6 +137,22 @@ def init_distributed(device: str = "cpu") -> DistContext:
         local_world=int(os.environ.get("LOCAL_WORLD_SIZE", str(dist.get_world_size()))),
     )
     return _CONTEXT
+
+
+def setup_training(config: ExperimentConfig) -> DistContext:
+    """What both trainers do first: join the process group (if any), refuse what several
+    processes cannot train yet (stages 0 and 1) and a batch that does not divide, and set
+    this process's share of ``train.num_threads``."""
+    tc = config.train
+    ctx = init_distributed()
+    if ctx.active and tc.stage != 2:
+        raise ValueError(
+            f"{config.name}: training over several processes supports stage 2 (clips) so far; "
+            "run stage 0 / 1 in one process"
+        )
+    ctx.check_batch(tc.batch_size, config.name)
+    torch.set_num_threads(ctx.threads(tc.num_threads))
+    return ctx
 
 
 def context() -> DistContext:

@@ -29,7 +29,7 @@ from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import sample_image_features
 from online3d.train.augment import augment, scene_crop
 from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
-from online3d.train.distributed import init_distributed
+from online3d.train.distributed import setup_training
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
 
@@ -84,14 +84,7 @@ def train_semseg(
 ) -> dict[str, Any]:
     """Train a semantic segmenter as ``config`` says; write checkpoints into ``run_dir``."""
     tc, dc = config.train, config.data
-    ctx = init_distributed()
-    if ctx.active and tc.stage != 2:
-        raise ValueError(
-            f"{config.name}: training over several processes supports stage 2 (clips) so far; "
-            "run stage 0 / 1 in one process"
-        )
-    ctx.check_batch(tc.batch_size, config.name)
-    torch.set_num_threads(ctx.threads(tc.num_threads))
+    ctx = setup_training(config)
     torch.manual_seed(tc.seed)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -194,11 +187,10 @@ def train_semseg(
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
-            picks = np.random.default_rng([tc.seed, 3, step]).choice(len(clips), tc.batch_size)
-            per_clip = []
-            for j, i in ctx.shard(list(enumerate(picks))):  # this process's clips
-                rng = np.random.default_rng([tc.seed, 3, step, j])  # clip j's own draws
-                per_clip.append(augment(load_frames(clips.refs(int(i)), rng), rng))
+            per_clip = [
+                augment(load_frames(clips.refs(i), rng), rng)
+                for i, rng in ctx.step_clips(tc.seed, step, len(clips), tc.batch_size)
+            ]
             state = model.new_state()
             total = torch.zeros(())
             for t in range(dc.clip_length):
