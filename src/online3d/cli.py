@@ -37,6 +37,13 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
         help="camera metres per frame (default: a 30 Hz hand-held scan; 0.05 0.2 gives a "
         "keyframe stream that walks the whole room in ~100 frames)",
     )
+    p.add_argument(
+        "--lookalikes",
+        action="store_true",
+        help="context mode: tables / desks / counters, cabinets / bookshelves / fridges and "
+        "doors / windows / pictures share one grammar per group, so only extent, placement "
+        "and context tell them apart",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -54,6 +54,10 @@ class SynthConfig:
         speed: (min, max) camera speed in metres per frame (one loop if it fits).
         point_spacing: grid spacing of the scene point cloud, metres.
         jpeg_quality: quality of the colour JPEGs.
+        lookalikes: the context mode: tables / desks / counters, cabinets / bookshelves /
+            refrigerators and doors / windows / pictures are built by one grammar per
+            group, so their class is told only by extent, placement and context
+            (:mod:`online3d.data.synth.lookalike`); the layout is the same as without.
     """
 
     frames: int = 300
@@ -73,6 +77,7 @@ class SynthConfig:
     speed: tuple[float, float] = field(default=(0.01, 0.02))
     point_spacing: float = 0.02
     jpeg_quality: int = 90
+    lookalikes: bool = False
 
     def __post_init__(self) -> None:
         if self.frames < 1 or self.width < 8 or self.height < 8:
@@ -163,7 +168,7 @@ class SynthScene:
             rng = np.random.default_rng([seed, index, 5])
             n = int(rng.integers(config.frames, config.frames_max + 1))
             config = dataclasses.replace(config, frames=n, frames_max=None)
-        return cls(int(seed), int(index), config, sample_layout(seed, index))
+        return cls(int(seed), int(index), config, sample_layout(seed, index, config.lookalikes))
 
     @property
     def room_type(self) -> str:
@@ -381,6 +386,7 @@ def run_synth_command(args: argparse.Namespace) -> int:
             height=args.height,
             pose_jitter=args.pose_jitter,
             speed=tuple(args.speed),
+            lookalikes=args.lookalikes,
         )
         paths = generate_dataset(
             args.out, args.scenes, args.seed, config, preview=args.preview, progress=not args.quiet
@@ -392,8 +398,9 @@ def run_synth_command(args: argparse.Namespace) -> int:
         str(config.frames) if config.frames_max is None
         else f"{config.frames}-{config.frames_max}"
     )  # fmt: skip
+    mode = ", look-alike classes" if config.lookalikes else ""
     print(
         f"wrote {len(paths)} SynthRooms scene(s) ({lengths} frames, "
-        f"{config.width}x{config.height}) to {Path(args.out).resolve()}"
+        f"{config.width}x{config.height}{mode}) to {Path(args.out).resolve()}"
     )
     return 0

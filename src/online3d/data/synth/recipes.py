@@ -22,6 +22,7 @@ from online3d.data.synth import shapes as sh
 from online3d.data.synth import storage as st
 from online3d.data.synth.appearance import Lighting, sample_lighting
 from online3d.data.synth.layout import Placer, footprint_rect, make_loop
+from online3d.data.synth.lookalike import lookalike
 from online3d.data.synth.primitives import PrimitiveSet, SceneObject, pack
 from online3d.data.synth.rooms import (
     add_door,
@@ -78,8 +79,14 @@ def room_type_of(seed: int, index: int) -> str:
     return ROOM_TYPES[int(perm[index % len(ROOM_TYPES)])]
 
 
-def sample_layout(seed: int, index: int) -> Layout:
-    """The layout of scene ``index`` of ``seed``; depends on (seed, index) only."""
+def sample_layout(seed: int, index: int, lookalikes: bool = False) -> Layout:
+    """The layout of scene ``index`` of ``seed``; depends on (seed, index) only.
+
+    With ``lookalikes`` the objects of the confusable groups are rebuilt by their group's
+    shared grammar (:mod:`online3d.data.synth.lookalike`), each from its own random stream;
+    everything else (room, object classes, sizes, poses, camera loop, lights) is the same
+    as without.
+    """
     if seed < 0 or index < 0:
         raise ValueError(f"synth layout: seed and index must be >= 0, got {seed}, {index}")
     rng = np.random.default_rng([seed, index, 1])
@@ -114,6 +121,10 @@ def sample_layout(seed: int, index: int) -> Layout:
         if len(P.objects) >= target or P.full:
             break
         _filler(P, kind)
+    if lookalikes:
+        P.objects[:] = [
+            lookalike(o, np.random.default_rng([seed, index, 11, o.instance])) for o in P.objects
+        ]
     placed = pack(P.objects)
     clutter = [_clutter(rng, o, placed) for o in P.objects]
     shell = fx.room_shell(rng, size, kind, P.openings, P.no_baseboard)
