@@ -253,6 +253,26 @@ def curve_detection() -> str:
     return _curve("curve_detection.json", "mAP@0.25")
 
 
+def curve_semseg() -> str:
+    return _curve("curve_semseg.json", "mIoU")
+
+
+def budget_detection() -> str:
+    """Rows of one stage-2 budget (seeds, recipes, ablations) on the whole-stream column."""
+    d = _load("budget_detection.json")
+    cols = d["columns"]
+    lines = [
+        "| row | config | " + " | ".join(f"mAP@0.25 / mAP@0.5 {c}" for c in cols) + " |",
+        "|---|---|" + "---|" * len(cols),
+    ]
+    for m in d["methods"]:
+        res = d["results"][m["name"]]
+        cfg = Path(m["run"]).name
+        cells = " | ".join(f"{_pct(res[c]['mAP@0.25'])} / {_pct(res[c]['mAP@0.5'])}" for c in cols)
+        lines.append(f"| {m['name']} | `{cfg}` | {cells} |")
+    return "\n".join(lines)
+
+
 def _curve(path: str, metric: str) -> str:
     d = _load(path)
     cols = d["protocol"]["columns"]
@@ -277,6 +297,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "stage2_speed": stage2_speed,
     "valset": valset,
     "curve_detection": curve_detection,
+    "curve_semseg": curve_semseg,
+    "budget_detection": budget_detection,
     "memory_scene_cap": memory_scene_cap,
     "synth": synth,
     "setup_demo": setup_demo,
