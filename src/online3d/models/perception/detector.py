@@ -32,7 +32,7 @@ from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.sparse_resnet import (
     SparseResNet,
 )
-from online3d.sparse import make_sparse
+from online3d.sparse import SparseConvTensor, make_sparse
 
 
 @dataclass
@@ -109,6 +109,18 @@ class Detector(nn.Module):
 
     def forward(self, batch: Batch, state: StreamState | None = None) -> DetectorOutput:
         """One step for B frames (one per stream). ``state`` is updated in place."""
+        _, levels, origin = self.encode(batch, state)
+        preds = self.head(levels, origin, self.voxel_size)
+        if state is not None:
+            state.t += 1
+        return DetectorOutput(preds, batch.size, origin)
+
+    def encode(
+        self, batch: Batch, state: StreamState | None = None
+    ) -> tuple[SparseConvTensor, list[SparseConvTensor], torch.Tensor]:
+        """Everything before the head: the (image-fused) stride-1 stem, the 4 backbone levels
+        after the (optional) point memory adapters, and the origin (3,) int64. Updates the
+        memories in ``state`` but not its step counter (the caller's step does)."""
         if len(batch.points) == 0:
             raise ValueError("Detector.forward: the batch has no points")
         vox, pooled, inverse = voxelize_points(
@@ -126,10 +138,7 @@ class Detector(nn.Module):
         levels = self.backbone.encode(stem)
         if self.adapters is not None and state is not None:
             levels = self.adapters.adapt_points(levels, origin, self.point_strides, state)
-        preds = self.head(levels, origin, self.voxel_size)
-        if state is not None:
-            state.t += 1
-        return DetectorOutput(preds, batch.size, origin)
+        return stem, levels, origin
 
     def forward_clip(
         self, batches: list[Batch], state: StreamState | None = None
