@@ -1,0 +1,336 @@
+"""RGB-D 3D instance segmentation: TD3D-SV, detection-based (DESIGN.md section 2b).
+
+Per frame: the detector's encoder (:meth:`Detector.encode`: ResNet-FPN, early fusion, sparse
+ResNet, optional point memory adapters) -> the FCAF3D proposal head -> TD3D's stride-1 "seg
+feats" (the finest level upsampled back onto the stem's voxels through the inverse of the
+backbone's first strided conv, added to the stem, one 3x3x3 conv) -> for each proposal box
+(enlarged by 8 cm) the seg feats of the voxels inside it -> the mask network
+(:mod:`online3d.models.heads.td3d_mask`) -> per-voxel foreground -> masks read out on the
+points.
+
+Training proposals (TD3D): the boxes predicted at the head's positive locations whose IoU
+with their assigned GT box is at least ``train_iou`` and whose best-IoU GT box is that
+assigned one, at most ``train_per_gt`` per GT box (the best by IoU). Inference: the detector's
+boxes (top ``test_top_k``, per-class NMS ``test_nms_iou``, score >= ``test_score``), each
+ROI's mask ``sigmoid(fg) > mask_threshold``, score = box score x mean foreground probability;
+overlaps are resolved by score, so every point belongs to at most one instance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from online3d.data.preprocess import Batch
+from online3d.geometry.boxes import box_iou_3d
+from online3d.models.adapters.online import StreamState
+from online3d.models.heads.fcaf3d import decode_boxes, predict_boxes
+from online3d.models.heads.fcaf3d_targets import assign_targets, fcaf3d_loss
+from online3d.models.heads.roi import ROI_MARGIN, ROI_MIN_VOXELS, RoiSet, roi_batch, roi_voxels
+from online3d.models.heads.td3d_mask import MaskHead, MaskHeadConfig, mask_loss, read_masks
+from online3d.models.perception.detector import Detector, DetectorOutput
+from online3d.models.point.blocks import SparseConvBlock
+from online3d.sparse import (
+    SparseConvTensor,
+    SparseInverseConv3d,
+    SubMConv3d,
+    batch_index,
+    coords_to_keys,
+)
+from online3d.sparse.tensor import world_coords
+
+
+@dataclass(frozen=True)
+class InstanceHeadConfig:
+    """The instance stage on top of the detector (TD3D values as defaults).
+
+    Attributes:
+        seg_channels: channels of the stride-1 seg feats (TD3D: 32).
+        mask: the mask network and its loss.
+        roi_margin / roi_min_voxels: ROI enlargement (metres) and the smallest kept ROI.
+        train_iou / train_per_gt: training proposals (see the module docstring).
+        test_top_k / test_nms_iou / test_score: inference proposals.
+        mask_weight: weight of the mask loss beside the detection losses.
+    """
+
+    seg_channels: int = 32
+    mask: MaskHeadConfig = field(default_factory=MaskHeadConfig)
+    roi_margin: float = ROI_MARGIN
+    roi_min_voxels: int = ROI_MIN_VOXELS
+    train_iou: float = 0.25
+    train_per_gt: int = 2
+    test_top_k: int = 1200
+    test_nms_iou: float = 0.4
+    test_score: float = 0.1
+    mask_weight: float = 1.0
+
+
+class SegFeats(nn.Module):
+    """TD3D's stride-1 features: ``conv3(stem + up(level_0))``; ``up`` inverts the
+    backbone's first strided conv (indice key ``down1``), so the output rows are the stem's."""
+
+    def __init__(self, stem_channels: int, level_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.up = SparseConvBlock(
+            SparseInverseConv3d(level_channels, stem_channels, 2, indice_key="down1"),
+            stem_channels,
+        )
+        self.out = SparseConvBlock(
+            SubMConv3d(stem_channels, out_channels, 3, indice_key="stem"), out_channels
+        )
+        self.out_channels = out_channels
+
+    def forward(self, stem: SparseConvTensor, level0: SparseConvTensor) -> SparseConvTensor:
+        up = self.up(level0)
+        if not torch.equal(up.indices, stem.indices):
+            raise RuntimeError("SegFeats: the upsampled level is not on the stem's voxels")
+        return self.out(stem.replace_feature(stem.features + up.features))
+
+
+@dataclass
+class InstanceOutput:
+    """One step's outputs.
+
+    Attributes:
+        detection: the proposal head's output (boxes per level).
+        seg: stride-1 seg feats, one row per voxel of the step's frames.
+        centres: (V, 3) float voxel centres (world metres) of ``seg``'s rows.
+        voxel_batch: (V,) int64 frame of each voxel.
+        point_voxel: (P,) int64 row in ``seg`` of each input point.
+    """
+
+    detection: DetectorOutput
+    seg: SparseConvTensor
+    centres: torch.Tensor
+    voxel_batch: torch.Tensor
+    point_voxel: torch.Tensor
+
+
+@dataclass
+class InstancePrediction:
+    """The instances of one frame (or scene): by descending score.
+
+    Attributes:
+        masks: (R, P) bool point masks over the frame's points (disjoint).
+        scores: (R,) float; classes: (R,) int64 SCANNET18; boxes: (R, 6) float metres.
+    """
+
+    masks: torch.Tensor
+    scores: torch.Tensor
+    classes: torch.Tensor
+    boxes: torch.Tensor
+
+
+def voxel_instances(point_voxel: torch.Tensor, instances: torch.Tensor, n: int) -> torch.Tensor:
+    """(n,) int64 instance of each voxel: the most frequent instance id of its points (0 =
+    none; ties to the smaller id)."""
+    out = torch.zeros(n, dtype=torch.int64, device=instances.device)
+    if len(point_voxel) == 0:
+        return out
+    pairs, counts = torch.unique(
+        torch.stack([point_voxel, instances.to(torch.int64)], 1), dim=0, return_counts=True
+    )  # sorted by (voxel, id)
+    order = torch.argsort(-counts, stable=True)  # by count, then (voxel, id)
+    order = order[torch.argsort(pairs[order, 0], stable=True)]  # by voxel, then the above
+    pairs = pairs[order]
+    first = torch.ones(len(pairs), dtype=torch.bool, device=pairs.device)
+    first[1:] = pairs[1:, 0] != pairs[:-1, 0]
+    out[pairs[first, 0]] = pairs[first, 1]
+    return out
+
+
+def training_proposals(
+    output: DetectorOutput,
+    gt_boxes: list[torch.Tensor],
+    gt_classes: list[torch.Tensor],
+    config: InstanceHeadConfig,
+    assign_threshold: int,
+    center_threshold: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """TD3D's training proposals.
+
+    Returns:
+        boxes (Q, 6) (detached), batch (Q,) int64 and gt_row (Q,) int64 (row of the matched box
+        in its batch item's GT).
+    """
+    levels = output.levels
+    t = assign_targets(
+        [p.centres for p in levels], [p.batch for p in levels], gt_boxes, gt_classes,
+        assign_threshold, center_threshold,
+    )  # fmt: skip
+    pos = torch.nonzero(t.positive).squeeze(1)
+    centres = torch.cat([p.centres for p in levels])[pos]
+    dist = torch.cat([p.distances for p in levels])[pos].detach()
+    bidx = torch.cat([p.batch for p in levels])[pos]
+    boxes = decode_boxes(centres, dist)
+    gt_row = t.gt_index[pos]
+    keep_boxes, keep_batch, keep_gt = [], [], []
+    for b in range(output.batch_size):
+        sel = torch.nonzero(bidx == b).squeeze(1)
+        if len(sel) == 0 or len(gt_boxes[b]) == 0:
+            continue
+        iou = box_iou_3d(boxes[sel], gt_boxes[b].to(boxes))  # (S, M_b)
+        best = iou.argmax(dim=1)
+        own = iou.gather(1, gt_row[sel].view(-1, 1)).squeeze(1)
+        ok = (best == gt_row[sel]) & (own >= config.train_iou)
+        for g in torch.unique(gt_row[sel][ok]).tolist():
+            cand = torch.nonzero(ok & (gt_row[sel] == g)).squeeze(1)
+            top = cand[torch.argsort(own[cand], descending=True)[: config.train_per_gt]]
+            keep_boxes.append(boxes[sel[top]])
+            keep_batch.append(torch.full((len(top),), b, dtype=torch.int64, device=boxes.device))
+            keep_gt.append(torch.full((len(top),), g, dtype=torch.int64, device=boxes.device))
+    if not keep_boxes:
+        z = torch.zeros(0, dtype=torch.int64, device=boxes.device)
+        return boxes.new_zeros(0, 6), z, z.clone()
+    return torch.cat(keep_boxes), torch.cat(keep_batch), torch.cat(keep_gt)
+
+
+class InstanceSegmenter(nn.Module):
+    """TD3D-SV (the detector without adapters) or its online version (with them).
+
+    Args:
+        detector: the proposal model (its encoder and FCAF3D head are used as they are).
+        seg: the stride-1 seg feats.
+        mask_head: the per-ROI mask network.
+        config: :class:`InstanceHeadConfig`.
+    """
+
+    def __init__(
+        self,
+        detector: Detector,
+        seg: SegFeats,
+        mask_head: MaskHead,
+        config: InstanceHeadConfig,
+    ) -> None:
+        super().__init__()
+        self.detector = detector
+        self.seg = seg
+        self.mask_head = mask_head
+        self.config = config
+
+    @property
+    def online(self) -> bool:
+        return self.detector.online
+
+    @property
+    def num_classes(self) -> int:
+        return self.detector.num_classes
+
+    def new_state(self) -> StreamState | None:
+        return self.detector.new_state()
+
+    def forward(self, batch: Batch, state: StreamState | None = None) -> InstanceOutput:
+        """One step for B frames (one per stream); ``state`` is updated in place."""
+        det = self.detector
+        stem, levels, origin = det.encode(batch, state)
+        preds = det.head(levels, origin, det.voxel_size)
+        seg = self.seg(stem, levels[0])
+        if state is not None:
+            state.t += 1
+        centres = (world_coords(seg, origin, 1).to(seg.features.dtype) + 0.5) * det.voxel_size
+        point_voxel = self._point_voxel(batch, seg, origin)
+        return InstanceOutput(
+            DetectorOutput(preds, batch.size, origin), seg, centres, batch_index(seg), point_voxel
+        )
+
+    def _point_voxel(
+        self, batch: Batch, seg: SparseConvTensor, origin: torch.Tensor
+    ) -> torch.Tensor:
+        """Row of ``seg`` holding each point (the encoder voxelised the points the same way)."""
+        vs = self.detector.voxel_size
+        pv = torch.floor(batch.points / vs).to(torch.int64)
+        key_p = _keys(batch.batch, pv)
+        key_v = _keys(batch_index(seg), world_coords(seg, origin, 1))
+        order = torch.argsort(key_v)
+        pos = torch.searchsorted(key_v[order], key_p)
+        return order[pos.clamp(max=len(order) - 1)]
+
+    def loss(
+        self,
+        output: InstanceOutput,
+        gt_boxes: list[torch.Tensor],
+        gt_classes: list[torch.Tensor],
+        gt_box_instances: list[torch.Tensor],
+        point_instances: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Detection losses + ``mask_weight`` x mask losses.
+
+        Args:
+            gt_boxes / gt_classes: per frame, (M_b, 6) metres and (M_b,) SCANNET18.
+            gt_box_instances: per frame, (M_b,) int64 instance id of each GT box.
+            point_instances: (P,) int64 GT instance of every input point (0 = none).
+        """
+        det = self.detector
+        losses = fcaf3d_loss(output.detection.levels, gt_boxes, gt_classes, det.head.config)
+        hc = det.head.config
+        boxes, bidx, grow = training_proposals(
+            output.detection, gt_boxes, gt_classes, self.config,
+            hc.assign_threshold, hc.center_threshold,
+        )  # fmt: skip
+        rois = self.rois(output, boxes, bidx)
+        kept = rois.kept.tolist()
+        roi_inst = bidx.new_tensor(
+            [int(gt_box_instances[int(bidx[k])][int(grow[k])]) for k in kept]
+        )
+        roi_cls = bidx.new_tensor([int(gt_classes[int(bidx[k])][int(grow[k])]) for k in kept])
+        vinst = voxel_instances(output.point_voxel, point_instances, len(output.centres))
+        logits = self.mask_logits(output, rois)
+        m = mask_loss(logits, rois, vinst, roi_inst, roi_cls, self.config.mask)
+        losses.update(m)
+        losses["rois"] = torch.tensor(float(rois.num_rois))
+        losses["total"] = losses["total"] + self.config.mask_weight * m["mask"]
+        return losses
+
+    def rois(self, output: InstanceOutput, boxes: torch.Tensor, box_batch: torch.Tensor) -> RoiSet:
+        return roi_voxels(
+            output.centres.detach(), boxes, output.voxel_batch, box_batch,
+            self.config.roi_margin, self.config.roi_min_voxels,
+        )  # fmt: skip
+
+    def mask_logits(self, output: InstanceOutput, rois: RoiSet) -> torch.Tensor:
+        if rois.num_rois == 0:
+            return output.seg.features.new_zeros(0, self.config.mask.num_classes + 1)
+        x, _ = roi_batch(
+            output.seg.features, world_coords(output.seg, output.detection.origin, 1), rois
+        )
+        return self.mask_head(x)
+
+    @torch.no_grad()
+    def predict(self, output: InstanceOutput, batch: Batch) -> list[InstancePrediction]:
+        """The instances of every frame of the step, on its points."""
+        c = self.config
+        dets = predict_boxes(
+            output.detection.levels, output.detection.batch_size, c.test_score, c.test_nms_iou,
+            c.test_top_k,
+        )  # fmt: skip
+        results = []
+        for b, (boxes, scores, classes) in enumerate(dets):
+            bb = torch.full((len(boxes),), b, dtype=torch.int64, device=boxes.device)
+            rois = self.rois(output, boxes, bb)
+            logits = self.mask_logits(output, rois)
+            vmask, mean_fg = read_masks(logits, rois, len(output.centres), c.mask.mask_threshold)
+            score = scores[rois.kept] * mean_fg
+            pts = torch.nonzero(batch.batch == b).squeeze(1)
+            pmask = vmask[:, output.point_voxel[pts]]
+            results.append(exclusive_masks(pmask, score, classes[rois.kept], boxes[rois.kept]))
+        return results
+
+
+def exclusive_masks(
+    masks: torch.Tensor, scores: torch.Tensor, classes: torch.Tensor, boxes: torch.Tensor
+) -> InstancePrediction:
+    """Instances by descending score with every point given to the best-scored mask holding
+    it; instances left without points are dropped."""
+    order = torch.argsort(scores, descending=True, stable=True)
+    masks, scores, classes, boxes = masks[order], scores[order], classes[order], boxes[order]
+    if len(masks):
+        taken = torch.cumsum(masks.to(torch.int32), dim=0) - masks.to(torch.int32)
+        masks = masks & (taken == 0)
+    keep = masks.any(dim=1) if len(masks) else torch.zeros(0, dtype=torch.bool)
+    return InstancePrediction(masks[keep], scores[keep], classes[keep], boxes[keep])
+
+
+def _keys(batch: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    return coords_to_keys(coords, batch)
