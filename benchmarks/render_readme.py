@@ -257,6 +257,21 @@ def curve_semseg() -> str:
     return _curve("curve_semseg.json", "mIoU")
 
 
+def oracle_detection() -> str:
+    """The ground-truth oracle rows of the detection benchmark."""
+    d = _load("oracle_detection.json")
+    cols = d["columns"]
+    lines = [
+        "| oracle | " + " | ".join(cols) + " |",
+        "|---|" + "---:|" * len(cols),
+    ]
+    for name, res in d["results"].items():
+        cells = " | ".join(f"{_pct(res[c]['mAP@0.25'])} / {_pct(res[c]['mAP@0.5'])}" for c in cols)
+        lines.append(f"| {name} | {cells} |")
+    lines += ["", "(mAP@0.25 / mAP@0.5, %; `benchmarks/results/oracle_detection.json`)"]
+    return "\n".join(lines)
+
+
 def budget_detection() -> str:
     """Rows of one stage-2 budget (seeds, recipes, ablations) on the whole-stream column."""
     d = _load("budget_detection.json")
@@ -299,6 +314,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_detection": curve_detection,
     "curve_semseg": curve_semseg,
     "budget_detection": budget_detection,
+    "oracle_detection": oracle_detection,
     "memory_scene_cap": memory_scene_cap,
     "synth": synth,
     "setup_demo": setup_demo,
