@@ -3,12 +3,15 @@ run, and disjoint instances on the points."""
 
 from __future__ import annotations
 
+import copy
+
 import torch
 
-from online3d.config import detector_small_config, replace
+from online3d.config import detector_adapter_config, detector_small_config, replace
 from online3d.data.preprocess import Batch
 from online3d.factory.models import build_detector
 from online3d.geometry.voxel import voxelize_points
+from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.td3d_mask import MaskHead, MaskHeadConfig
 from online3d.models.perception.instance import (
     InstanceHeadConfig,
@@ -117,3 +120,100 @@ def test_exclusive_masks_give_each_point_to_the_best_score():
     )
     assert out.masks.tolist() == [[False, True, True, False], [True, False, False, False]]
     assert out.classes.tolist() == [1, 0]  # the third lost its only point: dropped
+
+
+def _online_pair() -> tuple[InstanceSegmenter, InstanceSegmenter]:
+    torch.manual_seed(0)
+    sv = _model().eval()
+    cfg = detector_small_config(width=8, adapters=detector_adapter_config(image=False, to2d=False))
+    det = build_detector(replace(cfg, image=None))
+    online = InstanceSegmenter(det, sv.seg, sv.mask_head, sv.config)
+    online = copy.deepcopy(online)
+    missing, unexpected = online.load_state_dict(sv.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("detector.adapters.") for k in missing)
+    return sv, online.eval()
+
+
+def _views() -> list[Batch]:
+    """Three frames, each showing another third of the scene along x."""
+    batch, inst = _batch(3, 3000)
+    out = []
+    for lo, hi in ((-1.2, -0.4), (-0.4, 0.4), (0.4, 1.2)):
+        keep = (batch.points[:, 0] >= lo) & (batch.points[:, 0] < hi)
+        out.append(
+            Batch(
+                batch.points[keep],
+                batch.colors[keep],
+                batch.batch[keep],
+                batch.images,
+                batch.K,
+                batch.T_wc,
+                None,
+                inst[keep],
+                1,
+            )  # fmt: skip
+        )
+    return out
+
+
+def test_online_instance_model_with_untrained_adapters_equals_sv():
+    sv, online = _online_pair()
+    state = online.new_state()
+    with torch.no_grad():
+        for b in _views():
+            a, o = sv(b), online(b, state)
+            assert torch.allclose(a.seg.features, o.seg.features, atol=1e-5)
+            for la, lo in zip(a.detection.levels, o.detection.levels, strict=True):
+                assert torch.allclose(la.cls_logits, lo.cls_logits, atol=1e-5)
+                assert torch.allclose(la.distances, lo.distances, atol=1e-5)
+    assert state.t == 3 and state.stream is not None and state.stream.t == 3
+
+
+def test_online_streaming_equals_the_clip_and_memory_matters():
+    _, online = _online_pair()
+    with torch.no_grad():
+        for name, p in online.detector.adapters.named_parameters():
+            if "merge_bn" in name or "r2" in name or "bn2" in name:
+                p.normal_(0, 0.1)
+        views = _views()
+        clip = online.forward_clip(views)
+        state = online.new_state()
+        steps = [online(b, state) for b in views]
+    for a, b in zip(clip, steps, strict=True):
+        assert torch.allclose(a.seg.features, b.seg.features, atol=1e-6)
+        for la, lb in zip(a.detection.levels, b.detection.levels, strict=True):
+            assert torch.allclose(la.distances, lb.distances, atol=1e-6)
+    with torch.no_grad():  # the adapted levels of step 3 depend on steps 1-2
+        warm = online.new_state()
+        for b in views[:2]:
+            online(b, warm)
+        _, with_memory, _ = online.detector.encode(views[2], warm.stream)
+        _, without, _ = online.detector.encode(views[2], online.new_state().stream)
+    changed = max(
+        float((a.features - b.features).abs().max())
+        for a, b in zip(with_memory, without, strict=True)
+    )
+    assert changed > 1e-4  # the memory changes step 3
+
+
+def test_an_instance_survives_the_stream_and_its_mask_grows():
+    sv, _ = _online_pair()
+    with torch.no_grad():
+        sv.mask_head.out.bias[-1] = 8.0  # every ROI voxel foreground: the mask = the ROI's memory
+    fusion = BoxFusion()
+    state = sv.new_state()
+    sizes = []
+    box = BOXES[0].clone()
+    with torch.no_grad():
+        for t, view in enumerate(_views()):
+            sv(view, state)
+            part = box.clone()  # this frame's (partial) view of object 0, a little larger each time
+            part[3] = box[0] + (box[3] - box[0]) * (0.6 + 0.2 * t)
+            hist_boxes, hist_scores, hist_classes = fusion.update(
+                part[None], torch.tensor([0.9]), torch.tensor([2])
+            )
+            assert len(hist_boxes) == 1  # one instance, kept across frames
+            pred, world = sv.scene_instances(state, 0, hist_boxes, hist_scores, hist_classes)
+            assert len(pred.masks) == 1
+            sizes.append(int(pred.masks[0].sum()))
+    assert sizes[0] < sizes[1] <= sizes[2], sizes

@@ -25,6 +25,7 @@ from torch import nn
 
 from online3d.data.preprocess import Batch
 from online3d.geometry.boxes import box_iou_3d
+from online3d.models.adapters.memory import PointMemory
 from online3d.models.adapters.online import StreamState
 from online3d.models.heads.fcaf3d import decode_boxes, predict_boxes
 from online3d.models.heads.fcaf3d_targets import assign_targets, fcaf3d_loss
@@ -65,6 +66,30 @@ class InstanceHeadConfig:
     test_nms_iou: float = 0.4
     test_score: float = 0.1
     mask_weight: float = 1.0
+    seg_memory_voxels: int = 400_000
+
+
+@dataclass
+class InstanceState:
+    """Memory of B parallel streams: the adapters' memories (``stream``; None for TD3D-SV)
+    and the accumulated stride-1 seg feats of everything seen (``seg``, channel-wise max per
+    voxel, bounded by ``seg_memory_voxels``), which the mask stage reads (the paper's point
+    cloud memory of the high-resolution scene representation)."""
+
+    stream: StreamState | None
+    seg: PointMemory
+    t: int = 0
+
+    def reset(self) -> None:
+        if self.stream is not None:
+            self.stream.reset()
+        self.seg.reset()
+        self.t = 0
+
+    def detach_(self) -> None:
+        if self.stream is not None:
+            self.stream.detach_()
+        self.seg.detach_()
 
 
 class SegFeats(nn.Module):
@@ -218,22 +243,38 @@ class InstanceSegmenter(nn.Module):
     def num_classes(self) -> int:
         return self.detector.num_classes
 
-    def new_state(self) -> StreamState | None:
-        return self.detector.new_state()
+    def new_state(self) -> InstanceState:
+        """Fresh memories (adapters and seg feats) for a batch of streams."""
+        c = self.config
+        seg = PointMemory(self.seg.out_channels, c.seg_memory_voxels, c.seg_memory_voxels)
+        return InstanceState(self.detector.new_state(), seg)
 
-    def forward(self, batch: Batch, state: StreamState | None = None) -> InstanceOutput:
-        """One step for B frames (one per stream); ``state`` is updated in place."""
+    def forward(self, batch: Batch, state: InstanceState | None = None) -> InstanceOutput:
+        """One step for B frames (one per stream); ``state`` is updated in place (the
+        adapters' memories and the seg-feats memory)."""
         det = self.detector
-        stem, levels, origin = det.encode(batch, state)
+        stream = None if state is None else state.stream
+        stem, levels, origin = det.encode(batch, stream)
         preds = det.head(levels, origin, det.voxel_size)
         seg = self.seg(stem, levels[0])
         if state is not None:
+            coords = torch.cat([batch_index(seg)[:, None], world_coords(seg, origin, 1)], 1)
+            state.seg.merge(coords, seg.features, state.t)
             state.t += 1
+            if stream is not None:
+                stream.t += 1
         centres = (world_coords(seg, origin, 1).to(seg.features.dtype) + 0.5) * det.voxel_size
         point_voxel = self._point_voxel(batch, seg, origin)
         return InstanceOutput(
             DetectorOutput(preds, batch.size, origin), seg, centres, batch_index(seg), point_voxel
         )
+
+    def forward_clip(
+        self, batches: list[Batch], state: InstanceState | None = None
+    ) -> list[InstanceOutput]:
+        """A clip (list of steps of B streams) from a fresh memory, step by step."""
+        state = self.new_state() if state is None else state
+        return [self(b, state) for b in batches]
 
     def _point_voxel(
         self, batch: Batch, seg: SparseConvTensor, origin: torch.Tensor
@@ -316,6 +357,44 @@ class InstanceSegmenter(nn.Module):
             pmask = vmask[:, output.point_voxel[pts]]
             results.append(exclusive_masks(pmask, score, classes[rois.kept], boxes[rois.kept]))
         return results
+
+    @torch.no_grad()
+    def scene_instances(
+        self,
+        state: InstanceState,
+        item: int,
+        boxes: torch.Tensor,
+        scores: torch.Tensor,
+        classes: torch.Tensor,
+    ) -> tuple[InstancePrediction, torch.Tensor]:
+        """Instances of stream ``item`` for scene boxes (e.g. the fused box history), with
+        masks over the memory's voxels of that stream: every ROI reads the most complete seg
+        feats seen so far.
+
+        Returns:
+            The instances (masks (R, V) over the returned voxels) and the voxels (V, 3) int64
+            world coordinates at the base voxel.
+        """
+        mem = state.seg
+        rows = torch.nonzero(mem.coords[:, 0] == item).squeeze(1)
+        world = mem.coords[rows, 1:]
+        feats = mem.features[rows]
+        vs = self.detector.voxel_size
+        centres = (world.to(feats.dtype) + 0.5) * vs
+        zeros = torch.zeros(len(boxes), dtype=torch.int64, device=boxes.device)
+        rois = roi_voxels(
+            centres, boxes.to(centres), margin=self.config.roi_margin,
+            min_voxels=self.config.roi_min_voxels, box_batch=zeros,
+        )  # fmt: skip
+        if rois.num_rois:
+            x, _ = roi_batch(feats, world, rois)
+            logits = self.mask_head(x)
+        else:
+            logits = feats.new_zeros(0, self.config.mask.num_classes + 1)
+        vmask, mean_fg = read_masks(logits, rois, len(world), self.config.mask.mask_threshold)
+        k = rois.kept
+        pred = exclusive_masks(vmask, scores[k] * mean_fg, classes[k], boxes[k])
+        return pred, world
 
 
 def exclusive_masks(
