@@ -18,6 +18,8 @@ from typing import Any, TypeVar
 
 from online3d.data.preprocess import PreprocessConfig
 from online3d.models.heads.fcaf3d import FCAF3DHeadConfig
+from online3d.models.heads.td3d_mask import MaskHeadConfig
+from online3d.models.perception.instance import InstanceHeadConfig
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.models.point.sparse_resnet import SparseResNetConfig, sparse_resnet_small_config
 
@@ -117,6 +119,38 @@ class DetectorConfig:
     backbone: SparseResNetConfig = field(default_factory=SparseResNetConfig)
     head: FCAF3DHeadConfig = field(default_factory=FCAF3DHeadConfig)
     adapters: AdapterConfig | None = None
+
+
+@dataclass(frozen=True)
+class InstanceSegConfig:
+    """TD3D-SV (+ adapters): the detector that gives the proposals and the instance stage.
+
+    Attributes:
+        detector: :class:`DetectorConfig` (its adapters make the online version).
+        head: :class:`InstanceHeadConfig` (seg feats, mask network, proposal settings); its
+            ``mask.unet.in_channels`` must equal ``seg_channels``.
+    """
+
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    head: InstanceHeadConfig = field(default_factory=InstanceHeadConfig)
+
+
+def instance_small_config(
+    width: int = 16, adapters: AdapterConfig | None = None, seg_channels: int = 16
+) -> InstanceSegConfig:
+    """A CPU-sized TD3D: :func:`detector_small_config` proposals, ``seg_channels`` seg feats
+    and a mask U-Net of half TD3D's widths."""
+    unet = MinkUNetConfig(
+        in_channels=seg_channels,
+        stem_channels=16,
+        encoder_channels=(16, 32, 64, 128),
+        encoder_blocks=(1, 1, 1, 1),
+        decoder_channels=(64, 64, 64, 64),
+        decoder_blocks=(1, 1, 1, 1),
+        stem_kernel=5,
+    )
+    head = InstanceHeadConfig(seg_channels=seg_channels, mask=MaskHeadConfig(unet=unet))
+    return InstanceSegConfig(detector_small_config(width, adapters=adapters), head)
 
 
 def detector_adapter_config(**changes: object) -> AdapterConfig:

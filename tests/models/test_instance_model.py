@@ -5,11 +5,20 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 
-from online3d.config import detector_adapter_config, detector_small_config, replace
+from online3d.config import (
+    InstanceSegConfig,
+    detector_adapter_config,
+    detector_small_config,
+    from_dict,
+    instance_small_config,
+    replace,
+    to_dict,
+)
 from online3d.data.preprocess import Batch
-from online3d.factory.models import build_detector
+from online3d.factory.models import build_detector, build_instance_segmenter
 from online3d.geometry.voxel import voxelize_points
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.td3d_mask import MaskHead, MaskHeadConfig
@@ -217,3 +226,16 @@ def test_an_instance_survives_the_stream_and_its_mask_grows():
             assert len(pred.masks) == 1
             sizes.append(int(pred.masks[0].sum()))
     assert sizes[0] < sizes[1] <= sizes[2], sizes
+
+
+def test_instance_config_round_trips_and_builds():
+    cfg = instance_small_config(width=8, adapters=detector_adapter_config())
+    assert from_dict(InstanceSegConfig, to_dict(cfg)) == cfg
+    sv = build_instance_segmenter(replace(cfg, detector=replace(cfg.detector, adapters=None)))
+    online = build_instance_segmenter(cfg)
+    assert online.online and not sv.online
+    missing, unexpected = online.load_state_dict(sv.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("detector.adapters.") for k in missing)
+    bad = replace(cfg, head=replace(cfg.head, seg_channels=cfg.head.seg_channels + 1))
+    with pytest.raises(ValueError, match="seg_channels"):
+        build_instance_segmenter(bad)

@@ -7,15 +7,23 @@ builders (and the run loaders beside them) know both.
 
 from __future__ import annotations
 
-from online3d.config import AdapterConfig, DetectorConfig, ImageNetConfig, SegmenterConfig
+from online3d.config import (
+    AdapterConfig,
+    DetectorConfig,
+    ImageNetConfig,
+    InstanceSegConfig,
+    SegmenterConfig,
+)
 from online3d.models.adapters.image_adapter import ImageMemoryAdapter, MemoryTo2DAdapter
 from online3d.models.adapters.online import OnlineAdapters
 from online3d.models.adapters.point_adapter import PointMemoryAdapter
 from online3d.models.heads.fcaf3d import FCAF3DHead
+from online3d.models.heads.td3d_mask import MaskHead
 from online3d.models.image.fpn import build_resnet_fpn
 from online3d.models.image.heads import Aux2DSegHead
 from online3d.models.image.unet import ResNetUNet, build_resnet_unet
 from online3d.models.perception.detector import Detector
+from online3d.models.perception.instance import InstanceSegmenter, SegFeats
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.models.point.fusion import ImageFusion
 from online3d.models.point.minkunet import MinkUNet
@@ -99,3 +107,23 @@ def build_detector(cfg: DetectorConfig) -> Detector:
         img_ch = None if image_net is None else list(image_net.encoder_channels)
         adapters = build_adapters(cfg.adapters, backbone.out_channels, img_ch)
     return Detector(image_net, backbone, fusion, head, cfg.voxel_size, adapters)
+
+
+def build_instance_segmenter(cfg: InstanceSegConfig) -> InstanceSegmenter:
+    """TD3D-SV, or TD3D-SV + adapters when ``cfg.detector.adapters`` is set."""
+    h = cfg.head
+    if h.mask.unet.in_channels != h.seg_channels:
+        raise ValueError(
+            f"InstanceSegConfig: head.mask.unet.in_channels ({h.mask.unet.in_channels}) must "
+            f"equal head.seg_channels ({h.seg_channels})"
+        )
+    if h.mask.num_classes != cfg.detector.num_classes:
+        raise ValueError(
+            f"InstanceSegConfig: head.mask.num_classes ({h.mask.num_classes}) must equal "
+            f"detector.num_classes ({cfg.detector.num_classes})"
+        )
+    detector = build_detector(cfg.detector)
+    seg = SegFeats(
+        detector.backbone.stem_channels, detector.backbone.out_channels[0], h.seg_channels
+    )
+    return InstanceSegmenter(detector, seg, MaskHead(h.mask), h)
