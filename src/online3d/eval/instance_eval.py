@@ -1,0 +1,100 @@
+"""Instance segmentation of one sequence, online, and its scoring inputs.
+
+A sequence is streamed through an :class:`InstanceSegmenter` (memories reset at its start);
+every frame's boxes (top-k, per-class NMS) go through the box fusion of the detection task
+(same-class IoU match, "newer wins near ties", NMS); after the last frame the fused boxes
+crop the seg-feats memory, the mask stage gives one mask per box, and the masks are read out
+on the sequence's accumulated sampled points (the protocol of the authors' code: instance AP
+on the concatenated points of the sequence's frames). Points whose voxel left the bounded
+memory belong to no instance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from online3d.data.classes import SEMANTIC_TO_OBJECT
+from online3d.data.frame import IGNORE_LABEL
+from online3d.data.preprocess import FrameInput, collate
+from online3d.models.heads.box_fusion import BoxFusion
+from online3d.models.heads.fcaf3d import predict_boxes
+from online3d.models.perception.instance import InstanceSegmenter
+from online3d.sparse import coords_to_keys, lookup
+
+
+@dataclass
+class SequenceInstances:
+    """Instances of one sequence on its accumulated points.
+
+    Attributes:
+        masks: (R, P) bool, disjoint, over the concatenated sampled points of the frames.
+        scores: (R,) float; classes: (R,) int64 SCANNET18; boxes: (R, 6) fused boxes, metres.
+    """
+
+    masks: torch.Tensor
+    scores: torch.Tensor
+    classes: torch.Tensor
+    boxes: torch.Tensor
+
+
+@torch.no_grad()
+def run_instance_sequence(
+    model: InstanceSegmenter,
+    inputs: Sequence[FrameInput],
+    fusion: BoxFusion | None = None,
+    device: torch.device | str = "cpu",
+) -> SequenceInstances:
+    """Stream ``inputs`` through ``model`` (fresh memories) and segment the scene seen.
+
+    Args:
+        model: the instance model in eval mode (TD3D-SV or its online version).
+        inputs: the sequence's preprocessed frames.
+        fusion: the box fusion (default ``BoxFusion()``), reset first.
+    """
+    fusion = BoxFusion() if fusion is None else fusion
+    fusion.reset()
+    c = model.config
+    state = model.new_state()
+    fused = (torch.zeros(0, 6), torch.zeros(0), torch.zeros(0, dtype=torch.int64))
+    for f in inputs:
+        if len(f.points) == 0:
+            continue
+        out = model(collate([f]).to(device), state)
+        boxes, scores, classes = predict_boxes(
+            out.detection.levels, 1, c.test_score, c.test_nms_iou, c.test_top_k
+        )[0]
+        fused = fusion.update(boxes.cpu(), scores.cpu(), classes.cpu())
+    points = torch.cat([f.points for f in inputs]) if inputs else torch.zeros(0, 3)
+    boxes, scores, classes = (t.to(device) for t in fused)
+    pred, world = model.scene_instances(state, 0, boxes, scores, classes)
+    vs = model.detector.voxel_size
+    pv = torch.floor(points.to(device) / vs).to(torch.int64)
+    rows = lookup(coords_to_keys(world), coords_to_keys(pv))
+    masks = torch.zeros(len(pred.masks), len(points), dtype=torch.bool, device=pred.masks.device)
+    seen = rows >= 0
+    if len(pred.masks):
+        masks[:, seen] = pred.masks[:, rows[seen]]
+    return SequenceInstances(masks.cpu(), pred.scores.cpu(), pred.classes.cpu(), pred.boxes.cpu())
+
+
+def sequence_instance_truth(inputs: Sequence[FrameInput]) -> tuple[np.ndarray, np.ndarray]:
+    """GT of a sequence's accumulated points for :class:`InstanceEvaluator`: instance ids
+    (P,) int64 (0 = none) and each point's SCANNET18 class (P,) int64, -1 for non-object
+    classes (wall, floor) and unlabelled points (void)."""
+    if any(f.instances is None or f.labels is None for f in inputs):
+        raise ValueError(
+            f"{inputs[0].source if inputs else 'sequence'}: frames without labels or instance "
+            "ids; instance scoring needs label-filt/ and instance-filt/ in the scene folder"
+        )
+    if not inputs:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ids = torch.cat([f.instances for f in inputs]).numpy().astype(np.int64)  # type: ignore[misc]
+    labels = torch.cat([f.labels for f in inputs]).numpy().astype(np.int64)  # type: ignore[misc]
+    cls = np.full(len(labels), -1, dtype=np.int64)
+    ok = labels != IGNORE_LABEL
+    cls[ok] = SEMANTIC_TO_OBJECT[labels[ok]]
+    return ids, cls
