@@ -39,7 +39,9 @@ def test_a_changed_figure_is_caught(renderer):
     assert edited != readme and renderer.render(edited) == readme
 
 
-@pytest.mark.parametrize("name", ["online_semseg.json", "online_detection.json"])
+@pytest.mark.parametrize(
+    "name", ["online_semseg.json", "online_detection.json", "budget_detection.json"]
+)
 def test_every_benchmark_row_has_provenance(name):
     d = json.loads((RESULTS / name).read_text())
     assert d["methods"], name
@@ -60,3 +62,13 @@ def test_legacy_rows_name_their_config():
         assert d["legacy"]["note"]
         for m in d["methods"]:
             assert (ROOT / m["config"]).is_file(), (path.name, m["name"])
+
+
+def test_budget_rows_name_a_kept_config():
+    d = json.loads((RESULTS / "budget_detection.json").read_text())
+    for m in d["methods"]:
+        (run,) = m["provenance"]["runs"].values()
+        name = run["config"]["name"]
+        if Path(m["run"]).name == "det_synth_sv":  # the SV row: the shipped detector's stage 1
+            continue
+        assert (ROOT / "configs" / f"{name}.json").is_file(), m["name"]
