@@ -258,12 +258,14 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """One experiment. ``task`` "semseg" uses ``model``; "detection" uses ``detector``."""
+    """One experiment. ``task`` "semseg" uses ``model``; "detection" uses ``detector``;
+    "instance" uses ``instance`` (its proposal detector inside)."""
 
     name: str = "experiment"
     task: str = "semseg"
     model: SegmenterConfig = field(default_factory=SegmenterConfig)
     detector: DetectorConfig | None = None
+    instance: InstanceSegConfig | None = None
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     schema_version: int = SCHEMA_VERSION

@@ -156,6 +156,16 @@ def load_config(path: str | Path) -> ExperimentConfig:
 
 
 ADAPTER_PREFIX = "adapters."
+
+
+def adapter_prefix(model: torch.nn.Module) -> str:
+    """The state-dict prefix of a model's adapters: ``"adapters."`` (segmenter, detector) or
+    ``"detector.adapters."`` (the instance model, whose adapters live in its detector)."""
+    if getattr(model, "adapters", None) is None and hasattr(model, "detector"):
+        return "detector." + ADAPTER_PREFIX
+    return ADAPTER_PREFIX
+
+
 """Weights of the memory-based adapters; everything else is the single-view model."""
 
 

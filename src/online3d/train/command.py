@@ -20,13 +20,13 @@ def run_train_command(args: Any) -> int:
         from online3d.train.semseg import train_semseg
 
         summary = train_semseg(config, run_dir, resume=args.resume, progress=not args.quiet)
-    elif config.task == "detection":
+    elif config.task in ("detection", "instance"):
         from online3d.train.detection import train_detection
 
         summary = train_detection(config, run_dir, resume=args.resume, progress=not args.quiet)
     else:
         raise SystemExit(
-            f"online3d train: task {config.task!r} unknown (expected semseg or detection)"
+            f"online3d train: task {config.task!r} unknown (expected semseg, detection or instance)"
         )
     if ctx.is_main:
         print(f"{config.name}: checkpoint in {run_dir} ({summary['phases']})")

@@ -1,5 +1,7 @@
 """Training the 3D detector: stage 0 (offline, reconstructed scenes), 1 (single frames, FCAF3D-SV)
-and 2 (clips with memory-based adapters).
+and 2 (clips with memory-based adapters); and, with task "instance", the detection-based
+instance model (TD3D-SV, stages 1 and 2) on the same data, targets and steps, its loss adding
+the mask stage (each sample's targets then carry the GT boxes' instance ids).
 
 The shape follows :mod:`online3d.train.semseg`:
 
@@ -36,14 +38,15 @@ from online3d.data.dataset import (
 )
 from online3d.data.preprocess import FrameInput, collate
 from online3d.data.reconstruct import offline_training_scenes
-from online3d.factory.models import build_detector
+from online3d.factory.models import build_detector, build_instance_segmenter
 from online3d.models.perception.detector import Detector
+from online3d.models.perception.instance import InstanceSegmenter
 from online3d.train.augment import (
     random_world_transform,
     scene_crop,
     transform_frames,
 )
-from online3d.train.checkpoint import ADAPTER_PREFIX, WEIGHTS_NAME, load_weights
+from online3d.train.checkpoint import WEIGHTS_NAME, adapter_prefix, load_weights
 from online3d.train.distributed import setup_training
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
@@ -106,34 +109,59 @@ def observed_targets(
 
 
 def augment_with_boxes(
-    samples: list[FrameInput], targets: list[Targets], rng: np.random.Generator
-) -> tuple[list[FrameInput], list[Targets]]:
-    """One random right-angle world transform for all ``samples`` (a clip) and their boxes."""
+    samples: list[FrameInput], targets: list[Any], rng: np.random.Generator
+) -> tuple[list[FrameInput], list[Any]]:
+    """One random right-angle world transform for all ``samples`` (a clip) and their boxes
+    (the first element of each target tuple; the rest is kept)."""
     T = random_world_transform(rng, right_angles=True)
-    moved = [(transform_boxes(b, T), c) for b, c in targets]
+    moved = [(transform_boxes(t[0], T), *t[1:]) for t in targets]
     return transform_frames(samples, T), moved
 
 
+def box_instances(
+    instances: torch.Tensor | None, boxes: SceneBoxes, min_points: int
+) -> torch.Tensor:
+    """(M,) int64 instance ids of the boxes :func:`observed_targets` returns (same order)."""
+    assert instances is not None
+    return torch.from_numpy(boxes.observed(instances.cpu().numpy(), min_points).instances)
+
+
 def _detection_loss(
-    model: Detector, samples: list[FrameInput], targets: list[Targets], state: Any = None
+    model: Detector | InstanceSegmenter,
+    samples: list[FrameInput],
+    targets: list[Any],
+    state: Any = None,
 ) -> dict[str, torch.Tensor]:
-    out = model(collate(samples), state)
-    return model.loss(out, [t[0] for t in targets], [t[1] for t in targets])
+    batch = collate(samples)
+    out = model(batch, state)
+    boxes, classes = [t[0] for t in targets], [t[1] for t in targets]
+    if isinstance(model, InstanceSegmenter):
+        assert batch.instances is not None
+        return model.loss(out, boxes, classes, [t[2] for t in targets], batch.instances)
+    return model.loss(out, boxes, classes)
 
 
-def _logs(parts: dict[str, torch.Tensor], targets: list[Targets]) -> dict[str, float]:
+def _logs(parts: dict[str, torch.Tensor], targets: list[Any]) -> dict[str, float]:
     logs = {k: float(v.item()) for k, v in parts.items() if k != "total"}
     logs["gt_boxes"] = float(np.mean([len(t[0]) for t in targets])) if targets else 0.0
     return logs
 
 
 def _check_config(config: ExperimentConfig) -> None:
-    tc, det = config.train, config.detector
-    if config.task != "detection" or det is None:
-        raise ValueError(
-            f"{config.name}: train_detection needs task 'detection' and a 'detector' section "
-            f"(got task {config.task!r}, detector {'set' if det else 'null'})"
-        )
+    tc = config.train
+    if config.task == "instance":
+        if config.instance is None:
+            raise ValueError(f"{config.name}: task 'instance' needs an 'instance' section")
+        if tc.stage == 0:
+            raise ValueError(f"{config.name}: the instance model trains in stages 1 and 2 only")
+        det = config.instance.detector
+    else:
+        det = config.detector
+        if config.task != "detection" or det is None:
+            raise ValueError(
+                f"{config.name}: train_detection needs task 'detection' and a 'detector' "
+                f"section (got task {config.task!r}, detector {'set' if det else 'null'})"
+            )
     if tc.stage not in (0, 1, 2):
         raise ValueError(f"{config.name}: train.stage must be 0, 1 or 2, got {tc.stage}")
     if tc.stage == 0 and det.image is not None:
@@ -171,22 +199,28 @@ def train_detection(
     """
     _check_config(config)
     tc, dc = config.train, config.data
-    assert config.detector is not None
     ctx = setup_training(config)
     torch.manual_seed(tc.seed)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     scenes = list_scenes(dc.train_root, dc.max_scenes)
-    model = build_detector(config.detector)
+    model: Detector | InstanceSegmenter
+    if config.instance is not None and config.task == "instance":
+        model = build_instance_segmenter(config.instance)
+        image_net = model.detector.image_net
+    else:
+        assert config.detector is not None
+        model = build_detector(config.detector)
+        image_net = model.image_net
     if tc.init_from:
         init = Path(tc.init_from)
         load_weights(model, init / WEIGHTS_NAME if init.is_dir() else init,
-                     allow_missing_prefix=ADAPTER_PREFIX)  # fmt: skip
+                     allow_missing_prefix=adapter_prefix(model))  # fmt: skip
     if resume and (run_dir / WEIGHTS_NAME).is_file():
         load_weights(model, run_dir / WEIGHTS_NAME)
 
     frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
-    keep_frozen_eval = freeze_for_training(model, tc, [model.image_net], frozen_image)
+    keep_frozen_eval = freeze_for_training(model, tc, [image_net], frozen_image)
     params = param_groups(model, tc)
 
     if tc.stage == 0:
@@ -220,10 +254,15 @@ def train_detection(
     frames = SceneFrames(scenes, dc.keyframe_interval, dc.label_map)
     boxes = [load_scene_boxes(s, dc.label_map) for s in scenes]
 
-    def load(ref: Any, rng: np.random.Generator) -> tuple[FrameInput, Targets]:
+    with_ids = config.task == "instance"
+
+    def load(ref: Any, rng: np.random.Generator) -> tuple[FrameInput, Any]:
         f = frames.load(ref, dc.train, rng)
         where = f"{scenes[ref.scene].name} keyframe {ref.position}"
-        return f, observed_targets(f.instances, boxes[ref.scene], dc.min_box_points, where=where)
+        t = observed_targets(f.instances, boxes[ref.scene], dc.min_box_points, where=where)
+        if with_ids:
+            return f, (*t, box_instances(f.instances, boxes[ref.scene], dc.min_box_points))
+        return f, t
 
     if tc.stage == 1:
 
@@ -264,7 +303,7 @@ def train_detection(
 
 
 def _run(
-    model: Detector,
+    model: Detector | InstanceSegmenter,
     config: ExperimentConfig,
     run_dir: Path,
     main_loss: Any,

@@ -25,12 +25,22 @@ def freeze(module: torch.nn.Module | None) -> None:
 
 
 def frozen_modules(model: torch.nn.Module, tc: TrainConfig) -> list[torch.nn.Module]:
-    """The modules ``train.adapters_only`` keeps fixed: every child but ``adapters``."""
+    """The modules ``train.adapters_only`` keeps fixed: every module outside the model's
+    ``adapters`` (the largest sub-modules that hold no adapter; for the instance model, whose
+    adapters sit in its detector, the detector's other children and the instance stage)."""
     if not tc.adapters_only:
         return []
-    if tc.stage != 2 or getattr(model, "adapters", None) is None:
+    holder = model
+    while getattr(holder, "adapters", None) is None and hasattr(holder, "detector"):
+        holder = holder.detector
+    if tc.stage != 2 or getattr(holder, "adapters", None) is None:
         raise ValueError("train.adapters_only needs stage 2 and a model with adapters")
-    return [m for name, m in model.named_children() if name != "adapters"]
+    out: list[torch.nn.Module] = []
+    node = model
+    while node is not holder:
+        out += [m for name, m in node.named_children() if name != "detector"]
+        node = node.detector
+    return out + [m for name, m in holder.named_children() if name != "adapters"]
 
 
 def freeze_for_training(

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from online3d.config import ExperimentConfig, TrainConfig
 from online3d.train.checkpoint import (
+    adapter_prefix,
     capture_rng_state,
     load_train_state,
     restore_rng_state,
@@ -35,13 +36,15 @@ ParamGroups = list[dict[str, Any]]
 
 
 def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> ParamGroups:
-    """The trainable parameters in two groups: the adapters (``adapters.*``), whose learning
+    """The trainable parameters in two groups: the adapters (``adapters.*``, or
+    ``detector.adapters.*`` in the instance model), whose learning
     rate is ``cfg.adapter_lr_scale`` times ``cfg.lr`` (they start from zero and must move
     further than the pre-trained weights), and everything else at ``cfg.lr``."""
+    prefix = adapter_prefix(model)
     adapters, rest = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (adapters if name.startswith("adapters.") else rest).append(p)
+            (adapters if name.startswith(prefix) else rest).append(p)
     groups = [{"params": rest, "lr_scale": 1.0}]
     if adapters:
         groups.append({"params": adapters, "lr_scale": cfg.adapter_lr_scale})

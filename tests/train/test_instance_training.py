@@ -1,0 +1,74 @@
+"""Instance model training through ``train_detection`` (task "instance"): stage 1 lowers the
+loss with the mask stage on, stage 2 with ``adapters_only`` moves the adapters alone."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from online3d.config import (
+    DataConfig,
+    ExperimentConfig,
+    TrainConfig,
+    detector_adapter_config,
+    instance_small_config,
+    replace,
+)
+from online3d.data.preprocess import PreprocessConfig
+from online3d.data.synth.generate import SynthConfig, generate_dataset
+from online3d.train.detection import train_detection
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("inst_train") / "synth"
+    generate_dataset(root, 2, 0, SynthConfig(frames=6, width=80, height=60, point_spacing=0.05),
+                     progress=False)  # fmt: skip
+    return root
+
+
+def _config(root: Path, adapters: bool = False, **train: object) -> ExperimentConfig:
+    inst = instance_small_config(width=8, adapters=detector_adapter_config() if adapters else None)
+    det = replace(inst.detector, voxel_size=0.05, head=replace(inst.detector.head, prune_k=500))
+    data = DataConfig(
+        train_root=str(root), val_root=str(root), train=PreprocessConfig(num_points=1500),
+        test=PreprocessConfig(num_points=1500), min_box_points=30, clip_length=2, clip_gap=1,
+    )  # fmt: skip
+    base = dict(stage=1, steps=14, batch_size=2, lr=1e-2, weight_decay=1e-4, log_every=1,
+                scheduler="constant", checkpoint_every=1000, num_threads=1)  # fmt: skip
+    base.update(train)
+    return ExperimentConfig(name="inst_test", task="instance", instance=replace(inst, detector=det),
+                            data=data, train=TrainConfig(**base))  # type: ignore[arg-type]  # fmt: skip
+
+
+def _log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_stage1_lowers_the_loss_and_trains_the_mask_stage(data_root: Path, tmp_path: Path):
+    torch.manual_seed(0)
+    train_detection(_config(data_root), tmp_path / "sv", progress=False)
+    log = [r for r in _log(tmp_path / "sv") if "loss" in r]
+    loss = [r["loss"] for r in log]
+    assert sum(loss[-3:]) < 0.8 * sum(loss[:3]), loss
+    assert any(r.get("rois", 0) > 0 and r.get("mask", 0) > 0 for r in log)
+
+
+def test_stage2_adapters_only_moves_only_the_adapters(data_root: Path, tmp_path: Path):
+    torch.manual_seed(0)
+    sv = tmp_path / "sv"
+    train_detection(_config(data_root, steps=2), sv, progress=False)
+    cfg = _config(data_root, adapters=True, stage=2, steps=2, init_from=str(sv),
+                  adapters_only=True, batch_size=1)  # fmt: skip
+    train_detection(cfg, tmp_path / "online", progress=False)
+    before = load_file(str(sv / "model.safetensors"))
+    after = load_file(str(tmp_path / "online" / "model.safetensors"))
+    moved = [k for k in after if k.startswith("detector.adapters.")]
+    assert moved and any(not torch.equal(after[k], torch.zeros_like(after[k])) for k in moved)
+    for k, v in before.items():
+        if "num_batches_tracked" not in k:
+            assert torch.equal(v, after[k]), k
