@@ -30,7 +30,11 @@ def test_shipped_configs_round_trip(path):
     assert from_dict(ExperimentConfig, json.loads(json.dumps(to_dict(cfg)))) == cfg
     # the kind of model a config trains follows its name: offline = stage 0 point-only,
     # online = stage 2 with adapters, sv = stage 1
-    net = cfg.model if cfg.task == "semseg" else cfg.detector
+    if cfg.task == "instance":
+        assert cfg.instance is not None
+        net = cfg.instance.detector
+    else:
+        net = cfg.model if cfg.task == "semseg" else cfg.detector
     stage = {"offline": 0, "sv": 1}.get(path.stem.split("_")[2], 2)
     assert cfg.train.stage == stage
     assert (net.image is None) == (stage == 0)
