@@ -20,6 +20,7 @@ from online3d.config import (
 )
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.synth.generate import SynthConfig, generate_dataset
+from online3d.factory.runs import load_instance_segmenter
 from online3d.train.detection import train_detection
 
 
@@ -72,3 +73,8 @@ def test_stage2_adapters_only_moves_only_the_adapters(data_root: Path, tmp_path:
     for k, v in before.items():
         if "num_batches_tracked" not in k:
             assert torch.equal(v, after[k]), k
+    online, _ = load_instance_segmenter(tmp_path / "online")
+    inner, _ = load_instance_segmenter(tmp_path / "online", single_view=True)
+    assert online.online and not inner.online and not online.training
+    sd = inner.state_dict()
+    assert all(torch.equal(sd[k], before[k]) for k in before if "num_batches_tracked" not in k)

@@ -11,8 +11,9 @@ from pathlib import Path
 
 from online3d.config import ExperimentConfig
 from online3d.data.preprocess import PreprocessConfig
-from online3d.factory.models import build_detector, build_segmenter
+from online3d.factory.models import build_detector, build_instance_segmenter, build_segmenter
 from online3d.models.perception.detector import Detector
+from online3d.models.perception.instance import InstanceSegmenter
 from online3d.models.perception.segmenter import SemanticSegmenter
 from online3d.train.checkpoint import (
     ADAPTER_PREFIX,
@@ -61,6 +62,29 @@ def load_detector(
         assert cfg.detector is not None
     model = build_detector(cfg.detector)
     load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=ADAPTER_PREFIX if single_view else None)
+    return model.to(device).eval(), cfg
+
+
+def load_instance_segmenter(
+    run: str | Path, device: str = "cpu", single_view: bool = False
+) -> tuple[InstanceSegmenter, ExperimentConfig]:
+    """Build the instance model of a run folder and load its weights (eval mode).
+
+    ``single_view``: TD3D-SV inside an adapters-only online run (see ``load_segmenter``).
+    """
+    run_dir = resolve_run(run)
+    cfg = load_config(run_dir)
+    if cfg.task != "instance" or cfg.instance is None:
+        raise ValueError(
+            f"{run_dir}: task {cfg.task!r} is not instance segmentation (or its config has no "
+            "'instance')"
+        )
+    if single_view:
+        cfg = single_view_config(cfg, run_dir)
+        assert cfg.instance is not None
+    model = build_instance_segmenter(cfg.instance)
+    prefix = "detector." + ADAPTER_PREFIX
+    load_weights(model, run_dir / WEIGHTS_NAME, drop_prefix=prefix if single_view else None)
     return model.to(device).eval(), cfg
 
 

@@ -158,6 +158,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
 ADAPTER_PREFIX = "adapters."
 
 
+"""Weights of the memory-based adapters; everything else is the single-view model."""
+
+
 def adapter_prefix(model: torch.nn.Module) -> str:
     """The state-dict prefix of a model's adapters: ``"adapters."`` (segmenter, detector) or
     ``"detector.adapters."`` (the instance model, whose adapters live in its detector)."""
@@ -166,16 +169,16 @@ def adapter_prefix(model: torch.nn.Module) -> str:
     return ADAPTER_PREFIX
 
 
-"""Weights of the memory-based adapters; everything else is the single-view model."""
-
-
 def single_view_config(cfg: ExperimentConfig, run_dir: str | Path) -> ExperimentConfig:
     """``cfg`` with the adapters removed (``single_view`` loading or export of an online run).
 
     Raises ``ValueError`` for an online run trained without ``train.adapters_only``: its stage 2
     changed the single-view weights too, so it holds no single-view model.
     """
-    net = cfg.model if cfg.task == "semseg" else cfg.detector
+    if cfg.task == "instance" and cfg.instance is not None:
+        net = cfg.instance.detector
+    else:
+        net = cfg.model if cfg.task == "semseg" else cfg.detector
     if net.adapters is None:
         return cfg
     if not cfg.train.adapters_only:
@@ -184,6 +187,8 @@ def single_view_config(cfg: ExperimentConfig, run_dir: str | Path) -> Experiment
             "(train.adapters_only false), so it holds no single-view model; use the stage-1 run"
         )
     net = replace(net, adapters=None)
+    if cfg.task == "instance" and cfg.instance is not None:
+        return replace(cfg, instance=replace(cfg.instance, detector=net))
     return replace(cfg, model=net) if cfg.task == "semseg" else replace(cfg, detector=net)
 
 
