@@ -68,7 +68,7 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="the online benchmark (paper Table 3) on held-out scenes")
-    p.add_argument("--task", choices=["semseg", "detection"], default="semseg")
+    p.add_argument("--task", choices=["semseg", "detection", "instance"], default="semseg")
     p.add_argument("--data", required=True, help="folder of validation scenes")
     p.add_argument(
         "--method",
@@ -210,6 +210,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             from online3d.eval.detection_benchmark import run_detection_benchmark_command
 
             return run_detection_benchmark_command(args)
+        if args.task == "instance":
+            from online3d.eval.instance_benchmark import run_instance_benchmark_command
+
+            return run_instance_benchmark_command(args)
         from online3d.eval.benchmark import run_benchmark_command
 
         return run_benchmark_command(args)

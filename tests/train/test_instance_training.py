@@ -3,6 +3,7 @@ loss with the mask stage on, stage 2 with ``adapters_only`` moves the adapters a
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from online3d.config import (
 )
 from online3d.data.preprocess import PreprocessConfig
 from online3d.data.synth.generate import SynthConfig, generate_dataset
+from online3d.eval.benchmark import Method
+from online3d.eval.instance_benchmark import run_instance_benchmark, run_instance_benchmark_command
 from online3d.factory.runs import load_instance_segmenter
 from online3d.train.detection import train_detection
 
@@ -78,3 +81,23 @@ def test_stage2_adapters_only_moves_only_the_adapters(data_root: Path, tmp_path:
     assert online.online and not inner.online and not online.training
     sd = inner.state_dict()
     assert all(torch.equal(sd[k], before[k]) for k in before if "num_batches_tracked" not in k)
+
+
+def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: Path):
+    torch.manual_seed(0)
+    train_detection(_config(data_root, steps=2), tmp_path / "sv", progress=False)
+    ns = argparse.Namespace(
+        data=str(data_root), method=[f"TD3D-SV:sv={tmp_path / 'sv'}"], points=800,
+        max_scenes=1, keyframe_interval=1, out=str(tmp_path / "res" / "inst"), device="cpu",
+        threads=1, quiet=True, append=False, columns=["1 seq", "len 5"],
+    )  # fmt: skip
+    assert run_instance_benchmark_command(ns) == 0
+    data = json.loads((tmp_path / "res" / "inst.json").read_text())
+    assert data["task"] == "instance" and data["columns"] == ["1 seq", "len 5"]
+    res = data["results"]["TD3D-SV"]["1 seq"]
+    assert {"AP", "AP@0.5", "AP@0.25", "per_class"} <= set(res)
+    assert res["AP@0.25"] is None or 0.0 <= res["AP@0.25"] <= 1.0
+    assert data["methods"][0]["provenance"]["runs"]
+    with pytest.raises(ValueError, match="offline"):
+        run_instance_benchmark([Method("x", str(tmp_path / "sv"), "offline")], data_root,
+                               PreprocessConfig(num_points=800))  # fmt: skip

@@ -1,0 +1,162 @@
+"""The online instance-segmentation benchmark (paper Table 3, instance rows): the settings,
+method rows, per-row preprocessing, provenance and append-safe saving of the other two tasks;
+each sequence streamed through :func:`online3d.eval.instance_eval.run_instance_sequence`
+(memories and box history reset per sequence) and scored with ScanNet-style instance AP on
+its accumulated sampled points.
+
+Rows: ``sv`` (TD3D-SV: per-frame boxes fused, masks from the memory of its own stride-1
+features) and ``online`` (TD3D-SV + adapters). An ``offline`` row (TD3D on reconstructed
+scenes) needs a stage-0 instance model, which does not exist yet: it is refused.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from online3d.data.classes import SCANNET18
+from online3d.data.dataset import list_scenes
+from online3d.data.preprocess import PreprocessConfig
+from online3d.data.readers import ScanNetExportReader
+from online3d.eval.benchmark import (
+    Method,
+    merge_results,
+    method_preprocess,
+    method_rows,
+    parse_methods,
+    read_for_append,
+    save_result,
+    select_settings,
+)
+from online3d.eval.detection_eval import json_safe
+from online3d.eval.instance import InstanceEvaluator
+from online3d.eval.instance_eval import run_instance_sequence, sequence_instance_truth
+from online3d.eval.sequences import preprocess_many, split_sequences
+from online3d.factory.runs import load_instance_segmenter
+
+
+def run_instance_benchmark(
+    methods: list[Method],
+    data_root: str | Path,
+    preprocess: PreprocessConfig,
+    max_scenes: int | None = None,
+    keyframe_interval: int = 1,
+    device: str = "cpu",
+    progress: bool = True,
+    label_map: str | None = None,
+    command: Sequence[str] | None = None,
+    columns: Sequence[str] | None = None,
+    loader: Any = load_instance_segmenter,
+) -> dict[str, Any]:
+    """Every method on the selected settings; ``loader(run, device)`` gives (model, config).
+
+    Returns:
+        ``{"task": "instance", "columns", "methods", "scenes", "results": {method: {setting:
+        InstanceEvaluator.compute()}}, ...}``.
+    """
+    if not methods:
+        raise ValueError("run_instance_benchmark: no methods")
+    for m in methods:
+        if m.kind == "offline":
+            raise ValueError(
+                f"{m.name}: no offline instance model exists yet (TD3D on reconstructed scenes)"
+            )
+    settings = select_settings(columns)
+    scenes = list_scenes(data_root, max_scenes)
+    models, pres = {}, {}
+    for m in methods:
+        model, cfg = loader(m.run, device)
+        if m.kind == "online" and not model.online:
+            raise ValueError(f"{m.name}: {m.run} has no adapters but is listed as online")
+        models[m.name] = model
+        pres[m.name] = method_preprocess(cfg, preprocess)
+    names = list(SCANNET18[: next(iter(models.values())).num_classes])
+    evs = {
+        (m.name, s[0]): InstanceEvaluator(len(names), class_names=names)
+        for m in methods
+        for s in settings
+    }
+    sequences = {s[0]: 0 for s in settings}
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(scenes) * len(methods), desc="benchmark", disable=not progress)
+    for scene in scenes:
+        reader = ScanNetExportReader(scene, label_map=label_map,
+                                     keyframe_interval=keyframe_interval)  # fmt: skip
+        per_pre = preprocess_many(reader, pres.values())
+        n_frames = len(next(iter(per_pre.values())))
+        splits = {label: split_sequences(n_frames, mode, value)
+                  for label, mode, value in settings}  # fmt: skip
+        for label, seqs in splits.items():
+            sequences[label] += len(seqs)
+        for m in methods:
+            inputs = per_pre[pres[m.name]]
+            for label, seqs in splits.items():
+                for seq in seqs:
+                    part = [inputs[i] for i in seq]
+                    res = run_instance_sequence(models[m.name], part, device=device)
+                    ids, cls = sequence_instance_truth(part)
+                    evs[(m.name, label)].add_scene(
+                        res.masks.numpy(), res.scores.numpy(), res.classes.numpy(), ids, cls
+                    )
+            bar.update(1)
+    bar.close()
+    return {
+        "task": "instance",
+        "data": str(data_root),
+        "scenes": [s.name for s in scenes],
+        "num_points": preprocess.num_points,
+        "classes": names,
+        "columns": [s[0] for s in settings],
+        "sequences": sequences,
+        "methods": method_rows(methods, pres, data_root, command),
+        "seconds": time.perf_counter() - t0,
+        "results": {
+            m.name: {s[0]: evs[(m.name, s[0])].compute() for s in settings} for m in methods
+        },
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None or math.isnan(x) else f"{100 * x:.1f}"
+
+
+def format_instance_benchmark(result: dict[str, Any]) -> str:
+    """Plain-text table: one row per method, ``AP@0.25 / AP@0.5`` (%) per setting (the
+    paper's Table 3 figures for instances)."""
+    cols = result["columns"]
+    width = max(len("method"), *(len(n) for n in result["results"])) + 2
+    head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
+    lines = [head, "-" * len(head)]
+    for name, per in result["results"].items():
+        cells = [f"{_pct(per[c]['AP@0.25'])} / {_pct(per[c]['AP@0.5'])}" for c in cols]
+        lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
+    lines.append("(instance AP@0.25 / AP@0.5, %)")
+    return "\n".join(lines)
+
+
+def run_instance_benchmark_command(args: Any) -> int:
+    """``online3d benchmark --task instance`` (the arguments of the other two tasks)."""
+    methods = parse_methods(list(args.method or []))
+    torch.set_num_threads(args.threads)
+    pre = PreprocessConfig(num_points=args.points)
+    out = Path(args.out)
+    earlier, digest = read_for_append(out) if args.append else (None, None)
+    result = run_instance_benchmark(
+        methods, args.data, pre, args.max_scenes, args.keyframe_interval, args.device,
+        progress=not args.quiet, command=getattr(args, "command_line", None),
+        columns=getattr(args, "columns", None),
+    )  # fmt: skip
+    if earlier is not None:
+        result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
+    table = format_instance_benchmark(result)
+    print(table)
+    result["table"] = table
+    save_result(out, json_safe(result), args.append, digest)
+    print(f"wrote {out.with_suffix('.json')}")
+    return 0
