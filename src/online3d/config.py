@@ -230,6 +230,10 @@ class TrainConfig:
             fixed and in eval mode (the single-view model is kept exactly).
         snapshot_steps: after each of these steps, keep a loadable copy of the run (config
             and weights) in ``<run>/snapshots/step_NNNNNN`` (learning curves from one run).
+        frozen_bn: every batch norm outside the adapters stays in eval mode (its running
+            statistics as loaded) while its weights train; for fine-tuning a pre-trained
+            network on clips of one stream per process, whose per-frame statistics differ
+            from stage 1's batches.
     """
 
     stage: int = 1
@@ -254,6 +258,7 @@ class TrainConfig:
     eval_scenes: int | None = None
     num_threads: int = 2
     snapshot_steps: tuple[int, ...] = ()
+    frozen_bn: bool = False
 
 
 @dataclass(frozen=True)

@@ -53,3 +53,27 @@ def test_adapters_only_needs_stage_2_and_adapters(stage, adapters):
         freeze_for_training(
             model, TrainConfig(stage=stage, adapters_only=True), [model.image_net], True
         )
+
+
+def test_frozen_bn_keeps_pretrained_statistics_while_weights_train():
+    model = Toy()
+    model.adapters = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    keep = freeze_for_training(
+        model, TrainConfig(stage=2, frozen_bn=True), [model.image_net], freeze_image=True
+    )
+    assert trainable(model) == {"point_net", "adapters"}  # weights still train
+    model.train()
+    keep()
+    bn, adapter_bn = model.point_net[1], model.adapters[1]
+    assert not bn.training and adapter_bn.training
+    before, adapter_before = bn.running_mean.clone(), adapter_bn.running_mean.clone()
+    model.adapters(model.point_net(torch.randn(8, 2) * 5 + 3))
+    assert torch.equal(bn.running_mean, before)  # pre-trained statistics as loaded
+    assert not torch.equal(adapter_bn.running_mean, adapter_before)  # the adapters' adapt
+    # without the switch the same step moves the pre-trained statistics
+    plain = Toy()
+    freeze_for_training(plain, TrainConfig(stage=2), [plain.image_net], freeze_image=True)
+    plain.train()
+    ref = plain.point_net[1].running_mean.clone()
+    plain.point_net(torch.randn(8, 2) * 5 + 3)
+    assert not torch.equal(plain.point_net[1].running_mean, ref)

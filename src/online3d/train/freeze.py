@@ -43,6 +43,17 @@ def frozen_modules(model: torch.nn.Module, tc: TrainConfig) -> list[torch.nn.Mod
     return out + [m for name, m in holder.named_children() if name != "adapters"]
 
 
+def pretrained_norms(model: torch.nn.Module) -> list[torch.nn.Module]:
+    """The batch-norm layers outside the adapters (``train.frozen_bn`` keeps them in eval
+    mode)."""
+    return [
+        m
+        for name, m in model.named_modules()
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+        and not (name.startswith("adapters.") or ".adapters." in name)
+    ]
+
+
 def freeze_for_training(
     model: torch.nn.Module,
     tc: TrainConfig,
@@ -50,7 +61,8 @@ def freeze_for_training(
     freeze_image: bool,
 ) -> Callable[[], None]:
     """Freeze the image modules (when ``freeze_image``) and, with ``train.adapters_only``,
-    everything but the adapters.
+    everything but the adapters; with ``train.frozen_bn`` keep the pre-trained batch norms in
+    eval mode (weights still train).
 
     Returns:
         A callable that re-applies eval mode to the frozen modules; call it at the start of
@@ -61,9 +73,13 @@ def freeze_for_training(
         fixed += [m for m in image_modules if m is not None]
     fixed += frozen_modules(model, tc)
 
+    norms = pretrained_norms(model) if tc.frozen_bn else []
+
     def keep_frozen_eval() -> None:
         for m in fixed:
             freeze(m)
+        for m in norms:
+            m.eval()
 
     keep_frozen_eval()
     return keep_frozen_eval
