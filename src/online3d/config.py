@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 from online3d.data.preprocess import PreprocessConfig
 from online3d.models.heads.fcaf3d import FCAF3DHeadConfig
-from online3d.models.heads.td3d_mask import MaskHeadConfig
+from online3d.models.heads.td3d_mask import MaskHeadConfig, td3d_mask_unet_config
 from online3d.models.perception.instance import InstanceHeadConfig
 from online3d.models.point.minkunet import MinkUNetConfig
 from online3d.models.point.sparse_resnet import SparseResNetConfig, sparse_resnet_small_config
@@ -140,15 +140,7 @@ def instance_small_config(
 ) -> InstanceSegConfig:
     """A CPU-sized TD3D: :func:`detector_small_config` proposals, ``seg_channels`` seg feats
     and a mask U-Net of half TD3D's widths."""
-    unet = MinkUNetConfig(
-        in_channels=seg_channels,
-        stem_channels=16,
-        encoder_channels=(16, 32, 64, 128),
-        encoder_blocks=(1, 1, 1, 1),
-        decoder_channels=(64, 64, 64, 64),
-        decoder_blocks=(1, 1, 1, 1),
-        stem_kernel=5,
-    )
+    unet = td3d_mask_unet_config(seg_channels, width=16)
     head = InstanceHeadConfig(seg_channels=seg_channels, mask=MaskHeadConfig(unet=unet))
     return InstanceSegConfig(detector_small_config(width, adapters=adapters), head)
 

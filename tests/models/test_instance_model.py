@@ -196,8 +196,8 @@ def test_online_streaming_equals_the_clip_and_memory_matters():
         warm = online.new_state()
         for b in views[:2]:
             online(b, warm)
-        _, with_memory, _ = online.detector.encode(views[2], warm.stream)
-        _, without, _ = online.detector.encode(views[2], online.new_state().stream)
+        _, with_memory, _, _ = online.detector.encode(views[2], warm.stream)
+        _, without, _, _ = online.detector.encode(views[2], online.new_state().stream)
     changed = max(
         float((a.features - b.features).abs().max())
         for a, b in zip(with_memory, without, strict=True)

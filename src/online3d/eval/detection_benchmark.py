@@ -167,17 +167,41 @@ def _pct(x: float | None) -> str:
     return "-" if x is None or math.isnan(x) else f"{100 * x:.1f}"
 
 
-def format_detection_benchmark(result: dict[str, Any]) -> str:
-    """Plain-text table: one row per method, ``mAP@0.25 / mAP@0.5`` (%) per setting."""
+def format_pair_table(result: dict[str, Any], a: str, b: str, caption: str) -> str:
+    """Plain-text table of a benchmark result: one row per method, ``a / b`` (%) per setting."""
     cols = result["columns"]
     width = max(len("method"), *(len(n) for n in result["results"])) + 2
     head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
     lines = [head, "-" * len(head)]
     for name, per in result["results"].items():
-        cells = [f"{_pct(per[c]['mAP@0.25'])} / {_pct(per[c]['mAP@0.5'])}" for c in cols]
+        cells = [f"{_pct(per[c][a])} / {_pct(per[c][b])}" for c in cols]
         lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
-    lines.append("(mAP@0.25 / mAP@0.5, %)")
+    lines.append(caption)
     return "\n".join(lines)
+
+
+def format_detection_benchmark(result: dict[str, Any]) -> str:
+    """Plain-text table: one row per method, ``mAP@0.25 / mAP@0.5`` (%) per setting."""
+    return format_pair_table(result, "mAP@0.25", "mAP@0.5", "(mAP@0.25 / mAP@0.5, %)")
+
+
+def save_json_result(
+    out: Path,
+    result: dict[str, Any],
+    earlier: dict[str, Any] | None,
+    digest: str | None,
+    append: bool,
+    table_of: Any,
+) -> dict[str, Any]:
+    """Merge ``result`` (NaN-free) onto the rows saved before (``--append``), print its table
+    (``table_of(result)``) and save it atomically; returns the saved result."""
+    if earlier is not None:
+        result = merge_results(earlier, result, str(out.with_suffix(".json")))
+    table = table_of(result)
+    print(table)
+    result["table"] = table
+    save_result(out, json_safe(result), append, digest)
+    return result
 
 
 def _plot(result: dict[str, Any], key: str, path: Path) -> None:
@@ -204,12 +228,9 @@ def run_detection_benchmark_command(args: Any) -> int:
                                      progress=not args.quiet,
                                      command=getattr(args, "command_line", None),
                                      columns=getattr(args, "columns", None))  # fmt: skip
-    if earlier is not None:
-        result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
-    table = format_detection_benchmark(result)
-    print(table)
-    result["table"] = table
-    save_result(out, json_safe(result), args.append, digest)
+    result = save_json_result(
+        out, json_safe(result), earlier, digest, args.append, format_detection_benchmark
+    )
     png25 = out.with_suffix(".png")
     png50 = out.with_name(out.name + "_map50.png")
     _plot(result, "mAP@0.25", png25)

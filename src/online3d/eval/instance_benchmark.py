@@ -11,7 +11,6 @@ scenes) needs a stage-0 instance model, which does not exist yet: it is refused.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,14 +25,13 @@ from online3d.data.preprocess import PreprocessConfig
 from online3d.data.readers import ScanNetExportReader
 from online3d.eval.benchmark import (
     Method,
-    merge_results,
     method_preprocess,
     method_rows,
     parse_methods,
     read_for_append,
-    save_result,
     select_settings,
 )
+from online3d.eval.detection_benchmark import format_pair_table, save_json_result
 from online3d.eval.detection_eval import json_safe
 from online3d.eval.instance import InstanceEvaluator
 from online3d.eval.instance_eval import run_instance_sequence, sequence_instance_truth
@@ -122,22 +120,10 @@ def run_instance_benchmark(
     }
 
 
-def _pct(x: float | None) -> str:
-    return "-" if x is None or math.isnan(x) else f"{100 * x:.1f}"
-
-
 def format_instance_benchmark(result: dict[str, Any]) -> str:
     """Plain-text table: one row per method, ``AP@0.25 / AP@0.5`` (%) per setting (the
     paper's Table 3 figures for instances)."""
-    cols = result["columns"]
-    width = max(len("method"), *(len(n) for n in result["results"])) + 2
-    head = "method".ljust(width) + "".join(c.rjust(14) for c in cols)
-    lines = [head, "-" * len(head)]
-    for name, per in result["results"].items():
-        cells = [f"{_pct(per[c]['AP@0.25'])} / {_pct(per[c]['AP@0.5'])}" for c in cols]
-        lines.append(name.ljust(width) + "".join(x.rjust(14) for x in cells))
-    lines.append("(instance AP@0.25 / AP@0.5, %)")
-    return "\n".join(lines)
+    return format_pair_table(result, "AP@0.25", "AP@0.5", "(instance AP@0.25 / AP@0.5, %)")
 
 
 def run_instance_benchmark_command(args: Any) -> int:
@@ -152,11 +138,8 @@ def run_instance_benchmark_command(args: Any) -> int:
         progress=not args.quiet, command=getattr(args, "command_line", None),
         columns=getattr(args, "columns", None),
     )  # fmt: skip
-    if earlier is not None:
-        result = merge_results(earlier, json_safe(result), str(out.with_suffix(".json")))
-    table = format_instance_benchmark(result)
-    print(table)
-    result["table"] = table
-    save_result(out, json_safe(result), args.append, digest)
+    save_json_result(
+        out, json_safe(result), earlier, digest, args.append, format_instance_benchmark
+    )
     print(f"wrote {out.with_suffix('.json')}")
     return 0

@@ -23,15 +23,16 @@ from online3d.models.point.minkunet import MinkUNet, MinkUNetConfig
 from online3d.sparse import SparseConvTensor
 
 
-def td3d_mask_unet_config(in_channels: int = 32) -> MinkUNetConfig:
-    """TD3D's mask network: k5 input conv, 4 downsamplings, planes 32-64-128-256, decoder at
-    128, one basic block per stage."""
+def td3d_mask_unet_config(in_channels: int = 32, width: int = 32) -> MinkUNetConfig:
+    """TD3D's mask network (``width`` 32): k5 input conv, 4 downsamplings, planes
+    ``w, 2w, 4w, 8w``, decoder at ``4w``, one basic block per stage."""
+    w = width
     return MinkUNetConfig(
         in_channels=in_channels,
-        stem_channels=32,
-        encoder_channels=(32, 64, 128, 256),
+        stem_channels=w,
+        encoder_channels=(w, 2 * w, 4 * w, 8 * w),
         encoder_blocks=(1, 1, 1, 1),
-        decoder_channels=(128, 128, 128, 128),
+        decoder_channels=(4 * w, 4 * w, 4 * w, 4 * w),
         decoder_blocks=(1, 1, 1, 1),
         stem_kernel=5,
     )

@@ -109,7 +109,7 @@ class Detector(nn.Module):
 
     def forward(self, batch: Batch, state: StreamState | None = None) -> DetectorOutput:
         """One step for B frames (one per stream). ``state`` is updated in place."""
-        _, levels, origin = self.encode(batch, state)
+        _, levels, origin, _ = self.encode(batch, state)
         preds = self.head(levels, origin, self.voxel_size)
         if state is not None:
             state.t += 1
@@ -117,9 +117,10 @@ class Detector(nn.Module):
 
     def encode(
         self, batch: Batch, state: StreamState | None = None
-    ) -> tuple[SparseConvTensor, list[SparseConvTensor], torch.Tensor]:
+    ) -> tuple[SparseConvTensor, list[SparseConvTensor], torch.Tensor, torch.Tensor]:
         """Everything before the head: the (image-fused) stride-1 stem, the 4 backbone levels
-        after the (optional) point memory adapters, and the origin (3,) int64. Updates the
+        after the (optional) point memory adapters, the origin (3,) int64 and the (P,) int64 stem
+        row of every input point. Updates the
         memories in ``state`` but not its step counter (the caller's step does)."""
         if len(batch.points) == 0:
             raise ValueError("Detector.forward: the batch has no points")
@@ -138,7 +139,7 @@ class Detector(nn.Module):
         levels = self.backbone.encode(stem)
         if self.adapters is not None and state is not None:
             levels = self.adapters.adapt_points(levels, origin, self.point_strides, state)
-        return stem, levels, origin
+        return stem, levels, origin, inverse
 
     def forward_clip(
         self, batches: list[Batch], state: StreamState | None = None

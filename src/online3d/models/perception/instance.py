@@ -38,7 +38,6 @@ from online3d.sparse import (
     SparseInverseConv3d,
     SubMConv3d,
     batch_index,
-    coords_to_keys,
 )
 from online3d.sparse.tensor import world_coords
 
@@ -254,19 +253,18 @@ class InstanceSegmenter(nn.Module):
         adapters' memories and the seg-feats memory)."""
         det = self.detector
         stream = None if state is None else state.stream
-        stem, levels, origin = det.encode(batch, stream)
+        stem, levels, origin, point_voxel = det.encode(batch, stream)
         preds = det.head(levels, origin, det.voxel_size)
         seg = self.seg(stem, levels[0])
+        world, vbatch = world_coords(seg, origin, 1), batch_index(seg)
         if state is not None:
-            coords = torch.cat([batch_index(seg)[:, None], world_coords(seg, origin, 1)], 1)
-            state.seg.merge(coords, seg.features, state.t)
+            state.seg.merge(torch.cat([vbatch[:, None], world], 1), seg.features, state.t)
             state.t += 1
             if stream is not None:
                 stream.t += 1
-        centres = (world_coords(seg, origin, 1).to(seg.features.dtype) + 0.5) * det.voxel_size
-        point_voxel = self._point_voxel(batch, seg, origin)
+        centres = (world.to(seg.features.dtype) + 0.5) * det.voxel_size
         return InstanceOutput(
-            DetectorOutput(preds, batch.size, origin), seg, centres, batch_index(seg), point_voxel
+            DetectorOutput(preds, batch.size, origin), seg, centres, vbatch, point_voxel
         )
 
     def forward_clip(
@@ -275,18 +273,6 @@ class InstanceSegmenter(nn.Module):
         """A clip (list of steps of B streams) from a fresh memory, step by step."""
         state = self.new_state() if state is None else state
         return [self(b, state) for b in batches]
-
-    def _point_voxel(
-        self, batch: Batch, seg: SparseConvTensor, origin: torch.Tensor
-    ) -> torch.Tensor:
-        """Row of ``seg`` holding each point (the encoder voxelised the points the same way)."""
-        vs = self.detector.voxel_size
-        pv = torch.floor(batch.points / vs).to(torch.int64)
-        key_p = _keys(batch.batch, pv)
-        key_v = _keys(batch_index(seg), world_coords(seg, origin, 1))
-        order = torch.argsort(key_v)
-        pos = torch.searchsorted(key_v[order], key_p)
-        return order[pos.clamp(max=len(order) - 1)]
 
     def loss(
         self,
@@ -409,7 +395,3 @@ def exclusive_masks(
         masks = masks & (taken == 0)
     keep = masks.any(dim=1) if len(masks) else torch.zeros(0, dtype=torch.bool)
     return InstancePrediction(masks[keep], scores[keep], classes[keep], boxes[keep])
-
-
-def _keys(batch: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    return coords_to_keys(coords, batch)
