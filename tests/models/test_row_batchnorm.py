@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from online3d.models.adapters.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d
 
 
 def _pair(c: int = 4) -> tuple[RowBatchNorm1d, nn.BatchNorm1d]:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from online3d.config import ExperimentConfig, load_experiment, replace, to_dict
@@ -235,6 +236,34 @@ def load_weights(
             f"{'...' if len(bad_missing) > 5 else ''}, unexpected {result.unexpected_keys[:5]}"
         )
     return list(result.missing_keys)
+
+
+def load_init_weights(model: torch.nn.Module, path: str | Path) -> list[str]:
+    """``train.init_from``: the weights a run starts from (a run folder or a safetensors file).
+
+    Adapters may be absent (a single-view checkpoint starting stage 2). An instance model
+    also starts from a *detector* checkpoint (keys without the ``detector.`` prefix): the
+    detector's weights fill ``model.detector`` and the mask stage keeps its initial values.
+
+    Returns:
+        the model keys that kept their initial values.
+    """
+    path = Path(path)
+    path = path / WEIGHTS_NAME if path.is_dir() else path
+    detector = getattr(model, "detector", None)
+    if isinstance(detector, torch.nn.Module) and getattr(model, "adapters", None) is None:
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                keys = list(f.keys())
+        except Exception as e:  # safetensors raises several types for broken files
+            raise CheckpointError(f"{path}: cannot read weights ({e})") from e
+        if keys and not any(k.startswith("detector.") for k in keys):
+            kept = load_weights(detector, path, allow_missing_prefix=ADAPTER_PREFIX)
+            own = {"detector." + k for k in detector.state_dict()}
+            return ["detector." + k for k in kept] + [
+                k for k in model.state_dict() if k not in own
+            ]
+    return load_weights(model, path, allow_missing_prefix=adapter_prefix(model))
 
 
 def load_train_state(run_dir: str | Path) -> dict[str, Any] | None:

@@ -46,7 +46,7 @@ from online3d.train.augment import (
     scene_crop,
     transform_frames,
 )
-from online3d.train.checkpoint import WEIGHTS_NAME, adapter_prefix, load_weights
+from online3d.train.checkpoint import WEIGHTS_NAME, load_init_weights, load_weights
 from online3d.train.distributed import setup_training
 from online3d.train.freeze import freeze_for_training
 from online3d.train.loop import param_groups, run_loop
@@ -213,9 +213,7 @@ def train_detection(
         model = build_detector(config.detector)
         image_net = model.image_net
     if tc.init_from:
-        init = Path(tc.init_from)
-        load_weights(model, init / WEIGHTS_NAME if init.is_dir() else init,
-                     allow_missing_prefix=adapter_prefix(model))  # fmt: skip
+        load_init_weights(model, tc.init_from)
     if resume and (run_dir / WEIGHTS_NAME).is_file():
         load_weights(model, run_dir / WEIGHTS_NAME)
 

@@ -19,7 +19,7 @@ from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
-from online3d.models.adapters.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from online3d.models.adapters.memory import MERGE_RULES, PointMemory
-from online3d.models.adapters.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
 

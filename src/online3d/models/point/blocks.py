@@ -4,15 +4,19 @@ from __future__ import annotations
 
 from torch import nn
 
+from online3d.models.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv3d
 
 
 class SparseBNReLU(nn.Module):
-    """BatchNorm (+ optional ReLU) on a sparse tensor's features."""
+    """BatchNorm (+ optional ReLU) on a sparse tensor's features.
+
+    A single site in training (the coarsest level of a ROI mask network when every ROI is
+    tiny) is normalised with the running statistics (:class:`RowBatchNorm1d`)."""
 
     def __init__(self, channels: int, relu: bool = True) -> None:
         super().__init__()
-        self.bn = nn.BatchNorm1d(channels)
+        self.bn = RowBatchNorm1d(channels)
         self.relu = relu
 
     def forward(self, x: SparseConvTensor) -> SparseConvTensor:
