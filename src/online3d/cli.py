@@ -97,6 +97,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     from online3d.demo import (
         DEMO_SEED,
         DET_ONLINE_CHECKPOINT,
+        INST_ONLINE_CHECKPOINT,
         ONLINE_CHECKPOINT,
     )
 
@@ -115,13 +116,18 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
         "--sv-detector", default=None,
         help="FCAF3D-SV run (default: the online detector without adapters)",
     )  # fmt: skip
+    p.add_argument(
+        "--instances", default=str(INST_ONLINE_CHECKPOINT),
+        help="online instance run, adapters only (TD3D-SV is the run without its adapters); "
+        "'' to leave instances out",
+    )  # fmt: skip
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quiet", action="store_true")
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
+    from online3d.demo import DET_ONLINE_CHECKPOINT, INST_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT
 
     p = sub.add_parser("run", help="online perception of a recorded sequence (PNG + .rrd)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -130,6 +136,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="out/run")
     p.add_argument("--checkpoint", default=str(ONLINE_CHECKPOINT))
     p.add_argument("--detector", default=str(DET_ONLINE_CHECKPOINT), help="detector run")
+    p.add_argument(
+        "--instances", nargs="?", const=str(INST_ONLINE_CHECKPOINT), default=None,
+        metavar="RUN",
+        help="instance segmentation with this instance run (default: the shipped one); its "
+        "boxes replace the detector's",
+    )  # fmt: skip
     p.add_argument("--points", type=int, default=None)
     p.add_argument("--keyframe-interval", type=int, default=1)
     p.add_argument(
@@ -254,9 +266,16 @@ def _run_sequence(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"gravity: {gravity['description']}")
     det = args.detector if args.detector and Path(args.detector).exists() else None
+    if args.instances is not None:
+        if not Path(args.instances).exists():
+            raise SystemExit(
+                f"online3d run: no instance run at {args.instances} (train one with "
+                "`online3d train configs/inst_synth_online_adapters.json`, or give its folder)"
+            )
+        det = None  # the instance model's boxes are the detection output
     perceivers = {
         "online": OnlinePerceiver.from_checkpoint(
-            args.checkpoint, args.device, args.points, detector=det
+            args.checkpoint, args.device, args.points, detector=det, instances=args.instances
         )
     }
     out = Path(args.out)

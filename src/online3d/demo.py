@@ -3,7 +3,10 @@
 The demo generates a fresh SynthRooms scene (a seed no training scene uses), streams it frame
 by frame through the shipped online segmenter and the single-view model, prints per-frame
 progress and latency, reports the final mIoU of both on the observed points, writes a PNG of the
-labelled scene beside the ground truth and a rerun recording (``.rrd``) of the stream.
+labelled scene beside the ground truth and a rerun recording (``.rrd``) of the stream. With an
+instance model (the shipped one when present, or ``--instances``) it also streams TD3D-SV and
+its online version, scores their instances (AP on the fused points) and draws them coloured
+by instance beside the ground-truth instances.
 ``online3d run`` does the same on any sequence a reader knows (ScanNet export, ``.sens``,
 7-Scenes, TUM), with ground truth only where the data has labels.
 """
@@ -20,21 +23,25 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from online3d.data.classes import SCANNET18, SCANNET20
+from online3d.data.classes import SCANNET18, SCANNET20, SEMANTIC_TO_OBJECT, colorize_instances
 from online3d.data.dataset import SceneBoxes
 from online3d.data.frame import Frame
 from online3d.data.preprocess import preprocess_frame
 from online3d.eval.detection import DetectionEvaluator
 from online3d.eval.detection_eval import sequence_boxes
+from online3d.eval.instance import InstanceEvaluator
 from online3d.eval.provenance import provenance, sha256_file
 from online3d.eval.semseg import ConfusionMatrix
 from online3d.eval.sequences import voxel_ground_truth
 from online3d.fileio import atomic_write_json
+from online3d.models.perception.instance import voxel_instances
 from online3d.perceiver import OnlinePerceiver
+from online3d.sparse import coords_to_keys
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online_adapters"
 DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online_adapters_long"
+INST_ONLINE_CHECKPOINT = ASSETS / "inst_synth_online_adapters"
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
 DEMO_SPEED = (0.05, 0.2)
@@ -62,6 +69,31 @@ def observed_ground_truth(
     return out.numpy(), perceiver.fusion.points().numpy()
 
 
+def observed_instance_truth(
+    perceiver: OnlinePerceiver, frames: list[Frame]
+) -> tuple[np.ndarray, np.ndarray]:
+    """GT instance of every fused voxel of ``perceiver`` (the most frequent id of its sampled
+    points, 0 = none) and its SCANNET18 class (-1 for void and non-object classes), from the
+    frames' instance and semantic labels."""
+    inputs = [preprocess_frame(f, perceiver.preprocess) for f in frames]
+    if any(x.instances is None or x.labels is None for x in inputs):
+        raise ValueError("frames without instance or semantic labels have no instance truth")
+    pts = torch.cat([x.points for x in inputs])
+    inst = torch.cat([x.instances for x in inputs])  # type: ignore[misc]
+    keys = coords_to_keys(torch.floor(pts / perceiver.fusion.voxel_size).to(torch.int64))
+    uk, inv = torch.unique(keys, return_inverse=True)
+    ids = voxel_instances(inv, inst.to(torch.int64), len(uk))
+    fused = perceiver.fusion.keys
+    pos = torch.searchsorted(uk, fused).clamp(max=max(len(uk) - 1, 0))
+    hit = uk[pos] == fused if len(uk) else torch.zeros(len(fused), dtype=torch.bool)
+    out = torch.where(hit, ids[pos] if len(uk) else 0, torch.zeros_like(fused))
+    sem, _ = observed_ground_truth(perceiver, frames)
+    cls = np.full(len(sem), -1, dtype=np.int64)
+    ok = sem >= 0
+    cls[ok] = SEMANTIC_TO_OBJECT[sem[ok]]
+    return out.numpy(), cls
+
+
 def stream(
     perceivers: dict[str, OnlinePerceiver],
     frames: Iterable[Frame],
@@ -73,6 +105,7 @@ def stream(
     seen: list[Frame] = []
     latency: dict[str, list[float]] = {k: [] for k in perceivers}
     main = next(iter(perceivers))
+    inst = next((k for k, p in perceivers.items() if p.instances is not None), None)
     bar = tqdm(frames, total=total, desc="stream", unit="frame", disable=not progress)
     for step, frame in enumerate(bar):
         states = {k: p.step(frame) for k, p in perceivers.items()}
@@ -93,7 +126,19 @@ def stream(
                     keep = s.box_scores >= 0.3
                     recorder.log_boxes(step, s.boxes[keep], s.box_classes[keep],
                                        s.box_scores[keep])  # fmt: skip
+                if inst is not None:
+                    log_instances(recorder, step, states[inst])
     return seen, latency
+
+
+def log_instances(recorder: Any, step: int, s: Any, min_score: float = 0.3) -> None:
+    """Log a state's instances scored at least ``min_score`` (``world/instances``)."""
+    keep = s.instance_scores >= min_score
+    rows = np.full(len(keep) + 1, -1, dtype=np.int64)
+    rows[:-1][keep] = np.arange(int(keep.sum()))
+    ids = rows[s.instance_ids]  # -1 stays -1 (the last entry)
+    recorder.log_instances(step, s.points, ids, s.instance_boxes[keep],
+                           s.instance_classes[keep], s.instance_scores[keep])  # fmt: skip
 
 
 def _panels(
@@ -102,12 +147,26 @@ def _panels(
     camera: np.ndarray,
     gt_boxes: SceneBoxes | None,
     box_threshold: float,
+    texts: dict[str, str],
+    gt_instances: np.ndarray | None = None,
 ):
     from online3d.viz.render import ScenePanel
 
     panels = []
+    instance_panels = []
     for name, p in perceivers.items():
         s = p.scene()
+        if p.model is None and p.instances is not None:  # an instance model: by instance
+            keep = s.instance_scores >= box_threshold
+            ids = np.where(s.instance_ids >= 0, s.instance_ids, len(keep))
+            shown = np.append(keep, False)[ids]
+            instance_panels.append(ScenePanel(
+                name, s.points, colors=colorize_instances(np.where(shown, ids, -1)),
+                camera_path=camera, boxes=s.instance_boxes[keep],
+                box_classes=s.instance_classes[keep], box_scores=s.instance_scores[keep],
+                text=texts.get(name),
+            ))  # fmt: skip
+            continue
         keep = s.box_scores >= box_threshold
         labels = s.labels if p.model is not None else None
         rgb = None if labels is not None else (s.colors * 255).clip(0, 255).astype(np.uint8)
@@ -121,6 +180,7 @@ def _panels(
                 boxes=s.boxes[keep] if p.detector is not None else None,
                 box_classes=s.box_classes[keep] if p.detector is not None else None,
                 box_scores=s.box_scores[keep] if p.detector is not None else None,
+                text=texts.get(name),
             )  # fmt: skip
         )
     first = next(iter(perceivers.values())).scene()
@@ -130,9 +190,16 @@ def _panels(
     if gt is not None:
         panels.append(ScenePanel("ground truth", first.points, labels=gt, camera_path=camera,
                                  boxes=boxes, box_classes=classes))  # fmt: skip
-    else:
+    elif panels:
         rgb = (first.colors * 255).clip(0, 255).astype(np.uint8)
         panels.append(ScenePanel("colour", first.points, colors=rgb, camera_path=camera))
+    panels += instance_panels
+    if gt_instances is not None and instance_panels:
+        pts = instance_panels[0].points
+        panels.append(ScenePanel("ground-truth instances", pts,
+                                 colors=colorize_instances(np.where(gt_instances > 0,
+                                                                    gt_instances, -1)),
+                                 camera_path=camera))  # fmt: skip
     return panels
 
 
@@ -163,12 +230,17 @@ def run_perception(
         main = next(iter(perceivers.values()))
         scene = main.scene()
         rec.log_scene(len(seen), scene.points, scene.labels if main.model else None, scene.colors)
+        inst = next((p for p in perceivers.values() if p.instances is not None), None)
+        if inst is not None:
+            log_instances(rec, len(seen), inst.scene())
     if not seen:
         raise SystemExit("no valid frame in the stream: nothing to show")
     summary: dict[str, Any] = {"frames": len(seen), "methods": {}}
     gt = None
     if main.model is not None and all(f.semantic is not None for f in seen):
         gt, _ = observed_ground_truth(main, seen)
+    has_instance_truth = all(f.instance is not None and f.semantic is not None for f in seen)
+    gt_inst = gt_cls = None
     gt_boxes = None
     if scene_boxes is not None and all(f.instance is not None for f in seen):
         inputs = [preprocess_frame(f, main.preprocess) for f in seen]
@@ -191,12 +263,20 @@ def run_perception(
             res = ev.compute()
             entry["map25"], entry["map50"] = res["mAP@0.25"], res["mAP@0.5"]
             entry["boxes"] = int((b.scores >= show_threshold).sum())
+        if p.instances is not None and has_instance_truth:
+            if gt_inst is None:
+                gt_inst, gt_cls = observed_instance_truth(p, seen)
+            s = p.scene()
+            masks = s.instance_ids[None, :] == np.arange(len(s.instance_scores))[:, None]
+            iev = InstanceEvaluator(len(SCANNET18), class_names=list(SCANNET18))
+            iev.add_scene(masks, s.instance_scores, s.instance_classes, gt_inst, gt_cls)
+            res = iev.compute()
+            entry["ap"], entry["ap50"], entry["ap25"] = res["AP"], res["AP@0.5"], res["AP@0.25"]
+            entry["instances"] = int((s.instance_scores >= show_threshold).sum())
         summary["methods"][name] = entry
     camera = np.stack([f.T_wc[:3, 3] for f in seen])
-    texts = [_describe(name, e) for name, e in summary["methods"].items()]
-    panels = _panels(perceivers, gt, camera, gt_boxes, show_threshold)
-    for panel, text in zip(panels, texts, strict=False):
-        panel.text = text
+    texts = {name: _describe(name, e) for name, e in summary["methods"].items()}
+    panels = _panels(perceivers, gt, camera, gt_boxes, show_threshold, texts, gt_inst)
     render_scene_views(panels, out_dir / "scene.png", title=title, view="both")
     atomic_write_json(out_dir / "summary.json", summary, indent=2)
     return summary
@@ -208,6 +288,8 @@ def _describe(name: str, e: dict[str, Any]) -> str:
         parts.append(f"mIoU {100 * e['miou']:.1f}")
     if "map25" in e:
         parts.append(f"mAP@25 {100 * e['map25']:.1f}")
+    if "ap25" in e:
+        parts.append(f"AP@25 {100 * e['ap25']:.1f}")
     return ", ".join(parts)
 
 
@@ -219,6 +301,9 @@ def _print_summary(summary: dict[str, Any], out_dir: Path) -> None:
             line += f"  mIoU {100 * e['miou']:5.1f}  mAcc {100 * e['macc']:5.1f}"
         if "map25" in e:
             line += f"  mAP@25 {100 * e['map25']:5.1f}  mAP@50 {100 * e['map50']:5.1f}"
+        if "ap25" in e:
+            line += (f"  instance AP {100 * e['ap']:5.1f}  AP@50 {100 * e['ap50']:5.1f}  "
+                     f"AP@25 {100 * e['ap25']:5.1f}")  # fmt: skip
         print(line)
     print(f"wrote {out_dir / 'scene.png'}, {out_dir / 'stream.rrd'} (open with `rerun`), "
           f"{out_dir / 'summary.json'}")  # fmt: skip
@@ -244,7 +329,7 @@ def saved_benchmark(checkpoint: str | Path | None, task: str) -> dict[str, Any] 
         return None
     digest = sha256_file(weights)
     d = json.loads(table.read_text())
-    metric = "mIoU" if task == "semseg" else "mAP@0.25"
+    metric = {"semseg": "mIoU", "detection": "mAP@0.25", "instance": "AP@0.25"}[task]
 
     def mean(name: str) -> float:
         return float(np.mean([d["results"][name][c][metric] for c in d["columns"]]))
@@ -290,6 +375,13 @@ def run_demo_command(args: Any) -> int:
         ),
         "single-view": single_view,
     }
+    inst = getattr(args, "instances", None)
+    inst = inst if inst and Path(inst).exists() else None
+    if inst is not None:  # TD3D-SV inside the adapters-only online instance run
+        for name, sv in (("online instances", False), ("single-view instances", True)):
+            perceivers[name] = OnlinePerceiver.from_checkpoint(
+                None, args.device, args.points, instances=inst, single_view=sv
+            )
     scene = SynthScene.sample(args.seed, 0, SynthConfig(frames=args.frames, speed=DEMO_SPEED))
     print(
         f"demo: SynthRooms scene seed {args.seed} ({scene.room_type}, "
@@ -309,12 +401,13 @@ def run_demo_command(args: Any) -> int:
     summary["seconds"] = time.perf_counter() - t0
     summary["scene"] = {"name": scene.name, "room_type": scene.room_type,
                         "objects": len(scene.objects)}  # fmt: skip
-    runs = [r for r in (args.checkpoint, det_online, args.sv_checkpoint, args.sv_detector) if r]
+    runs = [r for r in (args.checkpoint, det_online, args.sv_checkpoint, args.sv_detector, inst)
+            if r]  # fmt: skip
     summary["provenance"] = provenance(
         runs, None, data_seeds={"synth_seed": args.seed, "synth_index": 0, "frames": args.frames}
     )
-    saved = {t: saved_benchmark(c, t) for t, c in
-             (("semseg", args.checkpoint), ("detection", det_online))}  # fmt: skip
+    pairs = (("semseg", args.checkpoint), ("detection", det_online), ("instance", inst))
+    saved = {t: saved_benchmark(c, t) for t, c in pairs}
     summary["saved_benchmark"] = {t: v for t, v in saved.items() if v is not None}
     atomic_write_json(out / "summary.json", summary, indent=2)
     _print_summary(summary, out)

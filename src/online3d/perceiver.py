@@ -6,7 +6,8 @@
 ...     scene = perceiver.step(frame)
 ...     print(scene.frame_index, len(scene.points), len(scene.boxes), scene.latency_ms)
 
-A perceiver holds a semantic segmenter, a detector, or both (they share the frame's
+A perceiver holds a semantic segmenter, a detector or an instance model (whose boxes take the
+detector's place), or a segmenter with one of the other two (they share the frame's
 preprocessing). A frame that fails validation (wrong shapes, NaN or non-rigid pose, no valid
 depth) is reported in the returned state (``skipped`` / ``reason``) and leaves the memories,
 the fused scene and the box history exactly as they were; so does an error inside a model.
@@ -27,10 +28,18 @@ import torch
 
 from online3d.data.frame import Frame, InvalidFrameError
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
-from online3d.factory.runs import load_detector, load_segmenter, run_preprocess
+from online3d.factory.runs import (
+    load_detector,
+    load_instance_segmenter,
+    load_segmenter,
+    run_preprocess,
+)
+from online3d.models.adapters.memory import PointMemory
 from online3d.models.heads.box_fusion import BoxFusion
+from online3d.models.heads.fcaf3d import predict_boxes
 from online3d.models.heads.semantic_fusion import FusionSnapshot, SemanticFusion
 from online3d.models.perception.detector import Detector
+from online3d.models.perception.instance import InstanceSegmenter, InstanceState, masks_on_points
 from online3d.models.perception.segmenter import SemanticSegmenter
 
 
@@ -40,6 +49,39 @@ def _empty(shape: tuple[int, ...], dtype: type = np.float32) -> np.ndarray:
 
 class NonFiniteOutputError(RuntimeError):
     """A model produced NaN or inf: the step is refused and the stream state restored."""
+
+
+@dataclass(frozen=True)
+class InstanceSource:
+    """What a step's instances are computed from, kept by reference (memories replace, never
+    mutate, their tensors): the instance model, its seg-feats memory after the step and the
+    fused scene boxes. The mask stage runs only when a state's instances are first read."""
+
+    model: InstanceSegmenter
+    seg: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    boxes: torch.Tensor
+    scores: torch.Tensor
+    classes: torch.Tensor
+
+    @torch.no_grad()
+    def instances(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(ids (M,) int64 per point, -1 = none; scores (R,); classes (R,); boxes (R, 6)) of
+        the fused boxes' masks read out on ``points`` (M, 3) world metres."""
+        m = self.model
+        dev = self.seg[1].device
+        mem = PointMemory(m.seg.out_channels, max(len(self.seg[0]), 1), max(len(self.seg[0]), 1))
+        mem.coords, mem.features, mem.timestamps = self.seg
+        pred, world = m.scene_instances(
+            InstanceState(None, mem), 0, self.boxes.to(dev), self.scores.to(dev),
+            self.classes.to(dev),
+        )  # fmt: skip
+        masks = masks_on_points(pred.masks, world, torch.tensor(points), m.detector.voxel_size)
+        ids = torch.full((len(points),), -1, dtype=torch.int64)
+        for r in range(len(masks)):  # masks are disjoint
+            ids[masks[r].cpu()] = r
+        return (ids.numpy(), pred.scores.cpu().numpy().astype(np.float32),
+                pred.classes.cpu().numpy().astype(np.int64),
+                pred.boxes.cpu().numpy().astype(np.float32))  # fmt: skip
 
 
 @dataclass
@@ -65,6 +107,14 @@ class SceneState:
         skipped: the frame was rejected; reason: why.
         frame_points: (P, 3) this step's sampled points; frame_scores: (P, C) their class
             scores before fusion (None for a skipped frame or without a segmenter).
+        instances: where the instance arrays come from (None without an instance model);
+            has_instances tells whether there is one.
+        instance_ids: (M,) int64 instance of each fused point (row of the arrays below),
+            -1 = none; every point belongs to at most one instance.
+        instance_scores: (R,) float32; instance_classes: (R,) int64 SCANNET18;
+            instance_boxes: (R, 6) float32 metres: the instances by descending score (each
+            a fused box whose mask kept points). Computed on first access (the mask stage
+            on the fused boxes over the seg-feats memory), then cached.
     """
 
     scene: FusionSnapshot
@@ -79,6 +129,34 @@ class SceneState:
     reason: str = ""
     frame_points: np.ndarray | None = None
     frame_scores: np.ndarray | None = None
+    instances: InstanceSource | None = None
+
+    @property
+    def has_instances(self) -> bool:
+        return self.instances is not None
+
+    @cached_property
+    def _instance_arrays(self) -> tuple[np.ndarray, ...]:
+        if self.instances is None:
+            return (np.full(self.scene.rows, -1, dtype=np.int64), _empty((0,)),
+                    _empty((0,), np.int64), _empty((0, 6)))  # fmt: skip
+        return tuple(_readonly(a) for a in self.instances.instances(self.points))
+
+    @property
+    def instance_ids(self) -> np.ndarray:
+        return self._instance_arrays[0]
+
+    @property
+    def instance_scores(self) -> np.ndarray:
+        return self._instance_arrays[1]
+
+    @property
+    def instance_classes(self) -> np.ndarray:
+        return self._instance_arrays[2]
+
+    @property
+    def instance_boxes(self) -> np.ndarray:
+        return self._instance_arrays[3]
 
     @cached_property
     def points(self) -> np.ndarray:
@@ -131,6 +209,10 @@ class OnlinePerceiver:
         fusion_voxel: prediction-fusion voxel edge, metres (paper 2 cm).
         detector: an optional :class:`Detector`; its boxes are fused across frames with
             :class:`BoxFusion` (paper: IoU 0.5, delta 0.03).
+        instances: an optional :class:`InstanceSegmenter` (TD3D-SV or online) in place of
+            ``detector``: its boxes are fused the same way (the paper keeps instances across
+            frames by 3D NMS on their boxes) and every state carries the instances of the
+            fused boxes, their masks read from the seg-feats memory on the fused points.
         box_threshold: score below which per-frame boxes are dropped before fusion.
         max_scene_voxels: optional bound on the fused scene map: past it, the voxels
             farthest from the current camera are dropped (see :class:`SemanticFusion`).
@@ -145,17 +227,28 @@ class OnlinePerceiver:
         detector: Detector | None = None,
         box_threshold: float = 0.1,
         max_scene_voxels: int | None = None,
+        instances: InstanceSegmenter | None = None,
     ) -> None:
-        if model is None and detector is None:
-            raise ValueError("OnlinePerceiver needs a segmenter, a detector or both")
+        if model is None and detector is None and instances is None:
+            raise ValueError("OnlinePerceiver needs a segmenter, a detector or an instance model")
+        if detector is not None and instances is not None:
+            raise ValueError(
+                "OnlinePerceiver: give a detector or an instance model, not both (the instance "
+                "model's boxes are the detection output)"
+            )
         self.device = torch.device(device)
         self.model = None if model is None else model.to(self.device).eval()
         self.detector = None if detector is None else detector.to(self.device).eval()
+        self.instances = None if instances is None else instances.to(self.device).eval()
         self.preprocess = preprocess or PreprocessConfig(num_points=20000)
         classes = 1 if model is None else model.num_classes
         self.fusion = SemanticFusion(classes, fusion_voxel, max_scene_voxels)
         self.state = None if model is None else model.new_state()
-        self.det_state = None if detector is None else detector.new_state()
+        self.det_state: Any = None
+        if detector is not None:
+            self.det_state = detector.new_state()
+        elif instances is not None:
+            self.det_state = instances.new_state()
         self.boxes = BoxFusion()
         self.box_threshold = box_threshold
         self.steps = 0
@@ -169,22 +262,28 @@ class OnlinePerceiver:
         detector: str | Path | None = None,
         single_view: bool = False,
         max_scene_voxels: int | None = None,
+        instances: str | Path | None = None,
     ) -> OnlinePerceiver:
-        """Build from run folders written by ``online3d train`` (segmenter and / or detector).
+        """Build from run folders written by ``online3d train`` (a segmenter, and a detector or
+        an instance model).
 
         ``single_view``: use the runs' models without their adapters (online runs trained
         with ``train.adapters_only`` contain their single-view models unchanged).
         """
-        model = cfg = det = None
+        model = cfg = det = inst = None
         if path is not None:
             model, cfg = load_segmenter(path, device, single_view)
         if detector is not None:
             det, det_cfg = load_detector(detector, device, single_view)
             cfg = cfg or det_cfg
+        if instances is not None:
+            inst, inst_cfg = load_instance_segmenter(instances, device, single_view)
+            cfg = cfg or inst_cfg
         if cfg is None:
             raise ValueError("from_checkpoint: give a segmenter run, a detector run or both")
         pre = run_preprocess(cfg.data.test, num_points)
-        return cls(model, pre, device, detector=det, max_scene_voxels=max_scene_voxels)
+        return cls(model, pre, device, detector=det, max_scene_voxels=max_scene_voxels,
+                   instances=inst)  # fmt: skip
 
     def reset(self) -> None:
         """Start a new scene: clear memories, fused predictions and the box history."""
@@ -223,11 +322,18 @@ class OnlinePerceiver:
             frame_points=None if frame is None else frame[0].numpy().copy(),
             frame_scores=None if frame is None else frame[1].numpy().copy(),
         )
-        if self.detector is not None:
+        if self.detector is not None or self.instances is not None:
             b = self.boxes
             state.boxes = b.boxes.numpy().copy()
             state.box_scores = b.scores.numpy().copy()
             state.box_classes = b.classes.numpy().copy()
+        if self.instances is not None:
+            seg = self.det_state.seg
+            b = self.boxes
+            state.instances = InstanceSource(
+                self.instances, (seg.coords, seg.features, seg.timestamps),
+                b.boxes.clone(), b.scores.clone(), b.classes.clone(),
+            )  # fmt: skip
         return state
 
     def step(self, frame: Frame | Mapping[str, Any]) -> SceneState:
@@ -265,6 +371,8 @@ class OnlinePerceiver:
                     det = tuple(t.cpu() for t in self.detector.predict(out, self.box_threshold)[0])
                     _check_finite("detector boxes", det[0])
                     _check_finite("detector box scores", det[1])
+                if self.instances is not None:
+                    det = self._instance_boxes(batch)
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             if scores is None:
@@ -282,6 +390,19 @@ class OnlinePerceiver:
         self.steps += 1
         latency = 1000 * (time.perf_counter() - t0)
         return self._scene(index, latency, frame=(inp.points, scores) if self.model else None)
+
+    def _instance_boxes(self, batch: Any) -> tuple[torch.Tensor, ...]:
+        """One instance-model step (memories updated): the frame's proposal boxes."""
+        assert self.instances is not None
+        out = self.instances(batch, self.det_state)
+        for lvl in out.detection.levels:
+            for name in ("cls_logits", "centerness", "distances"):
+                _check_finite(f"instance model {name}", getattr(lvl, name))
+        _check_finite("instance model seg feats", out.seg.features)
+        c = self.instances.config
+        score = max(c.test_score, self.box_threshold)
+        det = predict_boxes(out.detection.levels, 1, score, c.test_nms_iou, c.test_top_k)[0]
+        return tuple(t.cpu() for t in det)
 
     def scene(self) -> SceneState:
         """The current fused scene (as after the last processed frame)."""

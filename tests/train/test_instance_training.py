@@ -101,3 +101,27 @@ def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: 
     with pytest.raises(ValueError, match="offline"):
         run_instance_benchmark([Method("x", str(tmp_path / "sv"), "offline")], data_root,
                                PreprocessConfig(num_points=800))  # fmt: skip
+
+
+def test_instance_run_starts_from_a_detector_checkpoint(data_root: Path, tmp_path: Path):
+    from online3d.factory.models import build_detector, build_instance_segmenter
+    from online3d.train.checkpoint import WEIGHTS_NAME, load_init_weights, save_weights
+
+    cfg = _config(data_root)
+    assert cfg.instance is not None
+    torch.manual_seed(1)
+    det = build_detector(cfg.instance.detector)
+    save_weights(det, tmp_path / WEIGHTS_NAME)
+    torch.manual_seed(2)
+    model = build_instance_segmenter(cfg.instance)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    kept = load_init_weights(model, tmp_path)
+    sd, dsd = model.state_dict(), det.state_dict()
+    assert all(torch.equal(sd["detector." + k], v) for k, v in dsd.items())
+    rest = [k for k in sd if not k.startswith("detector.")]
+    assert rest and sorted(kept) == sorted(rest)  # the mask stage keeps its initial values
+    assert all(torch.equal(sd[k], fresh[k]) for k in rest)
+    # an instance checkpoint loads as a whole
+    model2 = build_instance_segmenter(cfg.instance)
+    save_weights(model, tmp_path / "inst.safetensors")
+    assert load_init_weights(model2, tmp_path / "inst.safetensors") == []

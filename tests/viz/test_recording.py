@@ -149,3 +149,33 @@ def test_errors(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun now fails
     with pytest.raises(ImportError, match="rerun SDK"):
         StreamRecorder(tmp_path / "none.rrd")
+
+
+def test_instances_read_back_coloured_by_id_with_labelled_boxes(tmp_path):
+    from online3d.data.classes import IGNORE_COLOR, colorize_instances
+
+    path = tmp_path / "inst.rrd"
+    pts = np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [2.0, 1.5, 0.2], [4.0, 4.0, 4.0]])
+    ids = np.array([0, 0, 1, -1])
+    boxes = np.array([[0, 0, 0, 1, 1, 1], [1, 1, 0, 3, 2, 0.8]], dtype=float)
+    with StreamRecorder(path) as rec:
+        rec.log_instances(2, pts, ids, boxes, [SCANNET18.index("chair"), 6], [0.834, 0.5])
+        with pytest.raises(ValueError, match="2 boxes"):
+            rec.log_instances(3, pts, np.array([0, 2, 1, -1]), boxes, [0, 0], [0.5, 0.5])
+    data = read_back(path)
+    cloud = data["/world/instances"][2]
+    colors = np.array(cloud["Points3D:colors"], dtype=np.uint32)
+    want = colorize_instances(ids).astype(np.uint32)
+    packed = (want[:, 0] << 24) | (want[:, 1] << 16) | (want[:, 2] << 8) | 255
+    assert colors.tolist() == packed.tolist()  # one colour per instance, grey for none
+    assert tuple(colorize_instances(np.array([-1]))[0]) == tuple(IGNORE_COLOR)
+    labels = data["/world/instances/boxes"][2]["Boxes3D:labels"]
+    assert labels == ["#0 chair 0.83", f"#1 {SCANNET18[6]} 0.50"]
+
+
+def test_instance_colours_are_stable_and_distinct():
+    from online3d.data.classes import colorize_instances
+
+    c = colorize_instances(np.arange(40))
+    assert len({tuple(x) for x in c}) == 40
+    assert np.array_equal(colorize_instances(np.array([5, 3, 5])), c[[5, 3, 5]])

@@ -159,3 +159,24 @@ def apply_lut(values: np.ndarray, lut: np.ndarray) -> np.ndarray:
     ok = (values >= 0) & (values < len(lut))
     out[ok] = lut[values[ok]]
     return out
+
+
+def colorize_instances(ids: np.ndarray) -> np.ndarray:
+    """(N,) int instance ids -> (N, 3) uint8 RGB: a distinct, stable colour per id (hues a
+    golden angle apart, three brightness levels), grey for -1 (no instance)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    out = np.empty((*ids.shape, 3), dtype=np.uint8)
+    out[...] = IGNORE_COLOR
+    ok = ids >= 0
+    k = ids[ok]
+    h = (k * 0.618033988749895) % 1.0
+    v = np.array([0.95, 0.75, 0.55])[(k // 7) % 3]
+    s = 0.85
+    i = np.floor(h * 6).astype(np.int64) % 6
+    f = h * 6 - np.floor(h * 6)
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    r = np.choose(i, [v, q, p, p, t, v])
+    g = np.choose(i, [t, v, v, q, p, p])
+    b = np.choose(i, [p, p, t, v, v, q])
+    out[ok] = (np.stack([r, g, b], -1) * 255).round().astype(np.uint8)
+    return out

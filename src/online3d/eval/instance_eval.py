@@ -22,8 +22,7 @@ from online3d.data.frame import IGNORE_LABEL
 from online3d.data.preprocess import FrameInput, collate
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.fcaf3d import predict_boxes
-from online3d.models.perception.instance import InstanceSegmenter
-from online3d.sparse import coords_to_keys, lookup
+from online3d.models.perception.instance import InstanceSegmenter, masks_on_points
 
 
 @dataclass
@@ -71,13 +70,7 @@ def run_instance_sequence(
     points = torch.cat([f.points for f in inputs]) if inputs else torch.zeros(0, 3)
     boxes, scores, classes = (t.to(device) for t in fused)
     pred, world = model.scene_instances(state, 0, boxes, scores, classes)
-    vs = model.detector.voxel_size
-    pv = torch.floor(points.to(device) / vs).to(torch.int64)
-    rows = lookup(coords_to_keys(world), coords_to_keys(pv))
-    masks = torch.zeros(len(pred.masks), len(points), dtype=torch.bool, device=pred.masks.device)
-    seen = rows >= 0
-    if len(pred.masks):
-        masks[:, seen] = pred.masks[:, rows[seen]]
+    masks = masks_on_points(pred.masks, world, points, model.detector.voxel_size)
     return SequenceInstances(masks.cpu(), pred.scores.cpu(), pred.classes.cpu(), pred.boxes.cpu())
 
 

@@ -260,9 +260,7 @@ def load_init_weights(model: torch.nn.Module, path: str | Path) -> list[str]:
         if keys and not any(k.startswith("detector.") for k in keys):
             kept = load_weights(detector, path, allow_missing_prefix=ADAPTER_PREFIX)
             own = {"detector." + k for k in detector.state_dict()}
-            return ["detector." + k for k in kept] + [
-                k for k in model.state_dict() if k not in own
-            ]
+            return ["detector." + k for k in kept] + [k for k in model.state_dict() if k not in own]
     return load_weights(model, path, allow_missing_prefix=adapter_prefix(model))
 
 

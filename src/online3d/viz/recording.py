@@ -13,6 +13,9 @@ classes, class id = SCANNET20 index, :data:`IGNORE_CLASS_ID` = ignore):
 - ``world/trajectory``: the camera centres so far, as a line strip.
 - ``world/scene``: the fused scene point cloud (class colours or RGB).
 - ``world/boxes``: predicted boxes, labelled ``"chair 0.83"``.
+- ``world/instances``: the fused scene coloured by instance (one stable colour per instance
+  id, grey for none), with ``world/instances/boxes``: each instance's box in its colour,
+  labelled ``"#3 chair 0.83"``.
 - ``metrics/<name>``: scalars (e.g. latency in ms); ``log``: text messages.
 
 Every call takes ``step`` (the frame or keyframe index) and logs on the ``step`` timeline.
@@ -27,7 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from online3d.data.classes import IGNORE_COLOR, SCANNET18, SCANNET20, SCANNET20_COLORS
+from online3d.data.classes import (
+    IGNORE_COLOR,
+    SCANNET18,
+    SCANNET20,
+    SCANNET20_COLORS,
+    colorize_instances,
+)
 from online3d.fileio import commit_temp, temp_sibling
 
 IGNORE_CLASS_ID = 255
@@ -246,6 +255,51 @@ class StreamRecorder:
                 labels=names,
             ),
         )
+
+    def log_instances(
+        self,
+        step: int,
+        points: np.ndarray,
+        ids: np.ndarray,
+        boxes: np.ndarray,
+        classes: np.ndarray,
+        scores: np.ndarray,
+        entity: str = "world/instances",
+    ) -> int:
+        """Log the fused scene coloured by instance and each instance's box.
+
+        Args:
+            points: (N, 3) float world metres; ids: (N,) int instance row per point (-1 none).
+            boxes: (R, 6) float metres, classes: (R,) SCANNET18, scores: (R,): the instances.
+
+        Returns:
+            the number of points logged (at most ``max_points``).
+        """
+        pts = _array(points, (None, 3), "log_instances: points").astype(np.float32)
+        ids = _array(ids, (len(pts),), "log_instances: ids").astype(np.int64)
+        b = _array(boxes, (None, 6), "log_instances: boxes").astype(np.float64)
+        r = len(b)
+        cls = _array(classes, (r,), "log_instances: classes").astype(np.int64)
+        sc = _array(scores, (r,), "log_instances: scores").astype(np.float64)
+        if len(ids) and ids.max(initial=-1) >= r:
+            raise ValueError(f"StreamRecorder.log_instances: ids refer to {ids.max() + 1} "
+                             f"instances, {r} boxes given")  # fmt: skip
+        if r and (cls.min() < 0 or cls.max() >= len(SCANNET18)):
+            raise ValueError("StreamRecorder.log_instances: classes must be SCANNET18 0..17")
+        keep = downsample_indices(len(pts), self.max_points)
+        if keep is not None:
+            pts, ids = pts[keep], ids[keep]
+        rr = self._at(step, "log_instances")
+        self._rec.log(entity, rr.Points3D(pts, colors=colorize_instances(ids), radii=0.01))
+        names = [
+            f"#{k} {SCANNET18[c]} {v:.2f}" for k, (c, v) in enumerate(zip(cls, sc, strict=True))
+        ]
+        self._rec.log(
+            f"{entity}/boxes",
+            rr.Boxes3D(mins=b[:, :3], sizes=b[:, 3:] - b[:, :3],
+                       colors=colorize_instances(np.arange(r)), labels=names),
+        )  # fmt: skip
+        return len(pts)
 
     def log_metric(self, step: int, name: str, value: float) -> None:
         """Log a scalar under ``metrics/<name>`` (``/`` in ``name`` makes sub-entities)."""

@@ -38,6 +38,8 @@ from online3d.sparse import (
     SparseInverseConv3d,
     SubMConv3d,
     batch_index,
+    coords_to_keys,
+    lookup,
 )
 from online3d.sparse.tensor import world_coords
 
@@ -89,6 +91,33 @@ class InstanceState:
         if self.stream is not None:
             self.stream.detach_()
         self.seg.detach_()
+
+    def snapshot(self) -> tuple:
+        """Cheap references to the current state (memories replace, never mutate, tensors)."""
+        stream = None if self.stream is None else self.stream.snapshot()
+        return self.t, stream, (self.seg.coords, self.seg.features, self.seg.timestamps)
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a :meth:`snapshot` (e.g. after a failed step)."""
+        self.t, stream, seg = snap
+        if self.stream is not None:
+            self.stream.restore(stream)
+        self.seg.coords, self.seg.features, self.seg.timestamps = seg
+
+    def state_dict(self) -> dict:
+        return {
+            "t": self.t,
+            "stream": None if self.stream is None else self.stream.state_dict(),
+            "seg": self.seg.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if (state.get("stream") is None) != (self.stream is None):
+            raise ValueError("instance stream state and model disagree on the adapters' memory")
+        if self.stream is not None:
+            self.stream.load_state_dict(state["stream"])
+        self.seg.load_state_dict(state["seg"])
+        self.t = int(state["t"])
 
 
 class SegFeats(nn.Module):
@@ -381,6 +410,27 @@ class InstanceSegmenter(nn.Module):
         k = rois.kept
         pred = exclusive_masks(vmask, scores[k] * mean_fg, classes[k], boxes[k])
         return pred, world
+
+
+def masks_on_points(
+    voxel_masks: torch.Tensor, world: torch.Tensor, points: torch.Tensor, voxel_size: float
+) -> torch.Tensor:
+    """Read voxel masks out on points.
+
+    Args:
+        voxel_masks: (R, V) bool over the voxels ``world`` (V, 3) int64 (base-voxel grid).
+        points: (P, 3) float world metres.
+
+    Returns:
+        (R, P) bool; points outside every voxel (e.g. dropped from a bounded memory) are False.
+    """
+    pv = torch.floor(points.to(voxel_masks.device) / voxel_size).to(torch.int64)
+    rows = lookup(coords_to_keys(world), coords_to_keys(pv))
+    out = torch.zeros(len(voxel_masks), len(points), dtype=torch.bool, device=voxel_masks.device)
+    seen = rows >= 0
+    if len(voxel_masks):
+        out[:, seen] = voxel_masks[:, rows[seen]]
+    return out
 
 
 def exclusive_masks(
