@@ -98,9 +98,27 @@ def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: 
     assert {"AP", "AP@0.5", "AP@0.25", "per_class"} <= set(res)
     assert res["AP@0.25"] is None or 0.0 <= res["AP@0.25"] <= 1.0
     assert data["methods"][0]["provenance"]["runs"]
-    with pytest.raises(ValueError, match="offline"):
+    with pytest.raises(ValueError, match="point-only"):  # an SV model is no offline row
         run_instance_benchmark([Method("x", str(tmp_path / "sv"), "offline")], data_root,
                                PreprocessConfig(num_points=800))  # fmt: skip
+
+
+def test_stage0_offline_model_trains_and_scores_as_an_offline_row(data_root: Path, tmp_path):
+    cfg = _config(data_root, stage=0, steps=8)
+    assert cfg.instance is not None
+    point_only = replace(cfg.instance, detector=replace(cfg.instance.detector, image=None))
+    cfg = replace(cfg, instance=point_only,
+                  data=replace(cfg.data, offline_points=3000, offline_crop=3.0))  # fmt: skip
+    torch.manual_seed(0)
+    train_detection(cfg, tmp_path / "off", progress=False)
+    log = [r for r in _log(tmp_path / "off") if "loss" in r]
+    assert len(log) == 8 and all(r["gt_boxes"] > 0 for r in log)
+    assert any(r.get("rois", 0) > 0 for r in log)  # the mask stage trains in stage 0 too
+    res = run_instance_benchmark([Method("TD3D offline", str(tmp_path / "off"), "offline")],
+                                 data_root, PreprocessConfig(num_points=800), max_scenes=1,
+                                 progress=False, columns=["1 seq", "len 5"])  # fmt: skip
+    assert res["sequences"]["1 seq"] == 1 and res["sequences"]["len 5"] >= 1
+    assert set(res["results"]["TD3D offline"]) == {"1 seq", "len 5"}
 
 
 def test_instance_run_starts_from_a_detector_checkpoint(data_root: Path, tmp_path: Path):

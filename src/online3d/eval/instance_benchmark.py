@@ -5,8 +5,8 @@ each sequence streamed through :func:`online3d.eval.instance_eval.run_instance_s
 its accumulated sampled points.
 
 Rows: ``sv`` (TD3D-SV: per-frame boxes fused, masks from the memory of its own stride-1
-features) and ``online`` (TD3D-SV + adapters). An ``offline`` row (TD3D on reconstructed
-scenes) needs a stage-0 instance model, which does not exist yet: it is refused.
+features), ``online`` (TD3D-SV + adapters) and ``offline`` (point-only TD3D trained on
+reconstructed scenes, stage 0, run once on each sequence's concatenated points).
 """
 
 from __future__ import annotations
@@ -34,7 +34,11 @@ from online3d.eval.benchmark import (
 from online3d.eval.detection_benchmark import format_pair_table, save_json_result
 from online3d.eval.detection_eval import json_safe
 from online3d.eval.instance import InstanceEvaluator
-from online3d.eval.instance_eval import run_instance_sequence, sequence_instance_truth
+from online3d.eval.instance_eval import (
+    run_instance_sequence,
+    run_offline_instance_sequence,
+    sequence_instance_truth,
+)
 from online3d.eval.sequences import preprocess_many, split_sequences
 from online3d.factory.runs import load_instance_segmenter
 
@@ -60,11 +64,6 @@ def run_instance_benchmark(
     """
     if not methods:
         raise ValueError("run_instance_benchmark: no methods")
-    for m in methods:
-        if m.kind == "offline":
-            raise ValueError(
-                f"{m.name}: no offline instance model exists yet (TD3D on reconstructed scenes)"
-            )
     settings = select_settings(columns)
     scenes = list_scenes(data_root, max_scenes)
     models, pres = {}, {}
@@ -72,6 +71,11 @@ def run_instance_benchmark(
         model, cfg = loader(m.run, device)
         if m.kind == "online" and not model.online:
             raise ValueError(f"{m.name}: {m.run} has no adapters but is listed as online")
+        if m.kind == "offline" and model.detector.image_net is not None:
+            raise ValueError(
+                f"{m.name}: {m.run} uses images; an offline row needs a point-only (stage 0) "
+                "instance model"
+            )
         models[m.name] = model
         pres[m.name] = method_preprocess(cfg, preprocess)
     names = list(SCANNET18[: next(iter(models.values())).num_classes])
@@ -97,7 +101,10 @@ def run_instance_benchmark(
             for label, seqs in splits.items():
                 for seq in seqs:
                     part = [inputs[i] for i in seq]
-                    res = run_instance_sequence(models[m.name], part, device=device)
+                    if m.kind == "offline":
+                        res = run_offline_instance_sequence(models[m.name], part, device)
+                    else:
+                        res = run_instance_sequence(models[m.name], part, device=device)
                     ids, cls = sequence_instance_truth(part)
                     evs[(m.name, label)].add_scene(
                         res.masks.numpy(), res.scores.numpy(), res.classes.numpy(), ids, cls

@@ -6,7 +6,8 @@ every frame's boxes (top-k, per-class NMS) go through the box fusion of the dete
 crop the seg-feats memory, the mask stage gives one mask per box, and the masks are read out
 on the sequence's accumulated sampled points (the protocol of the authors' code: instance AP
 on the concatenated points of the sequence's frames). Points whose voxel left the bounded
-memory belong to no instance.
+memory belong to no instance. An offline model (point-only TD3D, stage 0) runs once on the
+sequence's concatenated points (:func:`run_offline_instance_sequence`), as offline detection.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import torch
 from online3d.data.classes import SEMANTIC_TO_OBJECT
 from online3d.data.frame import IGNORE_LABEL
 from online3d.data.preprocess import FrameInput, collate
+from online3d.eval.detection_eval import join_inputs
 from online3d.models.heads.box_fusion import BoxFusion
 from online3d.models.heads.fcaf3d import predict_boxes
 from online3d.models.perception.instance import InstanceSegmenter, masks_on_points
@@ -72,6 +74,25 @@ def run_instance_sequence(
     pred, world = model.scene_instances(state, 0, boxes, scores, classes)
     masks = masks_on_points(pred.masks, world, points, model.detector.voxel_size)
     return SequenceInstances(masks.cpu(), pred.scores.cpu(), pred.classes.cpu(), pred.boxes.cpu())
+
+
+@torch.no_grad()
+def run_offline_instance_sequence(
+    model: InstanceSegmenter, inputs: Sequence[FrameInput], device: torch.device | str = "cpu"
+) -> SequenceInstances:
+    """A point-only instance model once on the concatenated points of the sequence (no
+    memory, no fusion): its instances over those points."""
+    if model.detector.image_net is not None:
+        raise ValueError("run_offline_instance_sequence: the model uses images; an offline "
+                         "model is point-only (stage 0)")  # fmt: skip
+    joined = join_inputs(inputs)
+    if len(joined.points) == 0:
+        z = torch.zeros(0)
+        return SequenceInstances(torch.zeros(0, 0, dtype=torch.bool), z, z.long(), z.view(0, 6))
+    batch = collate([joined]).to(device)
+    pred = model.predict(model(batch), batch)[0]
+    return SequenceInstances(pred.masks.cpu(), pred.scores.cpu(), pred.classes.cpu(),
+                             pred.boxes.cpu())  # fmt: skip
 
 
 def sequence_instance_truth(inputs: Sequence[FrameInput]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,8 @@
 """Training the 3D detector: stage 0 (offline, reconstructed scenes), 1 (single frames, FCAF3D-SV)
 and 2 (clips with memory-based adapters); and, with task "instance", the detection-based
-instance model (TD3D-SV, stages 1 and 2) on the same data, targets and steps, its loss adding
-the mask stage (each sample's targets then carry the GT boxes' instance ids).
+instance model (TD3D: offline in stage 0, TD3D-SV in 1, online in 2) on the same data, targets
+and steps, its loss adding the mask stage (each sample's targets then carry the GT boxes'
+instance ids).
 
 The shape follows :mod:`online3d.train.semseg`:
 
@@ -152,8 +153,6 @@ def _check_config(config: ExperimentConfig) -> None:
     if config.task == "instance":
         if config.instance is None:
             raise ValueError(f"{config.name}: task 'instance' needs an 'instance' section")
-        if tc.stage == 0:
-            raise ValueError(f"{config.name}: the instance model trains in stages 1 and 2 only")
         det = config.instance.detector
     else:
         det = config.detector
@@ -220,6 +219,7 @@ def train_detection(
     frozen_image = tc.freeze_image and (tc.stage == 2 or tc.init_from is not None)
     keep_frozen_eval = freeze_for_training(model, tc, [image_net], frozen_image)
     params = param_groups(model, tc)
+    with_ids = config.task == "instance"
 
     if tc.stage == 0:
         gts = offline_training_scenes(
@@ -241,6 +241,11 @@ def train_detection(
                                  where=f"scene {scenes[i].name}")
                 for s, i in zip(samples, picks, strict=True)
             ]  # fmt: skip
+            if with_ids:
+                targets = [
+                    (*t, box_instances(s.instances, gt_boxes[i], dc.min_box_points))
+                    for t, s, i in zip(targets, samples, picks, strict=True)
+                ]
             moved = [
                 augment_with_boxes([s], [t], rng) for s, t in zip(samples, targets, strict=True)
             ]
@@ -251,8 +256,6 @@ def train_detection(
 
     frames = SceneFrames(scenes, dc.keyframe_interval, dc.label_map)
     boxes = [load_scene_boxes(s, dc.label_map) for s in scenes]
-
-    with_ids = config.task == "instance"
 
     def load(ref: Any, rng: np.random.Generator) -> tuple[FrameInput, Any]:
         f = frames.load(ref, dc.train, rng)
