@@ -7,6 +7,14 @@ After k = 10, 50, 200 keyframes of one SynthRooms stream, time
 as medians over a few repeats, in one run (ratios are what to compare on a shared machine).
 Also times the single-view model at 5k and 20k points per frame.
 
+``--task instance`` times what a user reading the instances after every frame pays: the step
+(memory update, boxes, box fusion) plus the mask stage on every fused box over the seg-feats
+memory. TD3D-SV keeps that memory too, so both models stream the same frames and the ratio
+isolates the adapters; the offline column is left out unless ``--offline`` names a run.
+
+    .venv/bin/python benchmarks/bench_latency.py --task instance \
+        --online runs/inst_synth_online_adapters --sv runs/inst_synth_sv
+
     .venv/bin/python benchmarks/bench_latency.py --task semseg --online runs/semseg_synth_online \
         --sv runs/semseg_synth_sv --offline runs/semseg_synth_offline
     .venv/bin/python benchmarks/bench_latency.py --task detection \
@@ -33,9 +41,11 @@ from online3d.config import load_experiment
 from online3d.data.preprocess import FrameInput, PreprocessConfig, collate, preprocess_frame
 from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.eval.provenance import provenance
-from online3d.factory.models import build_detector, build_segmenter
-from online3d.factory.runs import load_detector, load_segmenter
+from online3d.factory.models import build_detector, build_instance_segmenter, build_segmenter
+from online3d.factory.runs import load_detector, load_instance_segmenter, load_segmenter
 from online3d.fileio import atomic_write_json
+from online3d.models.heads.box_fusion import BoxFusion
+from online3d.models.heads.fcaf3d import predict_boxes
 
 ROOT = Path(__file__).resolve().parents[1]
 LATENCY_SEED = 3
@@ -44,13 +54,37 @@ LATENCY_SEED = 3
 
 def model_from(task: str, run: str | None, kind: str):
     """A trained run, or the untrained model of ``configs/<task>_synth_<kind>.json``."""
-    prefix = "semseg" if task == "semseg" else "det"
+    prefix = {"semseg": "semseg", "detection": "det", "instance": "inst"}[task]
+    loaders = {"semseg": load_segmenter, "detection": load_detector,
+               "instance": load_instance_segmenter}  # fmt: skip
     if run:
-        return (load_segmenter if task == "semseg" else load_detector)(run)[0]
+        return loaders[task](run)[0]
+    if task == "instance" and kind == "online":
+        kind = "online_adapters"
     cfg = load_experiment(ROOT / "configs" / f"{prefix}_synth_{kind}.json")
     if task == "semseg":
         return build_segmenter(cfg.model).eval()
+    if task == "instance":
+        assert cfg.instance is not None
+        return build_instance_segmenter(cfg.instance).eval()
     return build_detector(cfg.detector).eval()
+
+
+class InstanceStep:
+    """One instance step of a stream: forward (memories), boxes, box fusion, and the masks of
+    every fused box read from the seg-feats memory (what ``SceneState.instance_ids`` costs)."""
+
+    def __init__(self, model) -> None:
+        self.model, self.fusion = model, BoxFusion()
+
+    def __call__(self, b, state) -> int:
+        c = self.model.config
+        out = self.model(b, state)
+        boxes = predict_boxes(out.detection.levels, 1, c.test_score, c.test_nms_iou,
+                              c.test_top_k)[0]  # fmt: skip
+        fused = self.fusion.update(*boxes)
+        pred, _ = self.model.scene_instances(state, 0, *fused)
+        return len(pred.scores)
 
 
 def step_fn(task: str, model):
@@ -71,7 +105,7 @@ def timed(fn, repeats: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", choices=["semseg", "detection"], default="semseg")
+    ap.add_argument("--task", choices=["semseg", "detection", "instance"], default="semseg")
     ap.add_argument("--online")
     ap.add_argument("--sv")
     ap.add_argument("--offline")
@@ -83,6 +117,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     t = args.task
+    if t == "instance":
+        return instance_main(args)
     online_model = model_from(t, args.online, "online")
     online, sv = step_fn(t, online_model), step_fn(t, model_from(t, args.sv, "sv"))
     offline = step_fn(t, model_from(t, args.offline, "offline"))
@@ -145,6 +181,54 @@ def main() -> None:
         "benchmark": f"latency_{t}", "points": args.points, "threads": args.threads,
         "sv_steps": rows, "keyframes": {str(k): v for k, v in results.items()},
         "checkpoints": {"online": args.online, "sv": args.sv, "offline": args.offline},
+        "machine": platform.platform(), "cpu_threads": torch.get_num_threads(),
+        "provenance": provenance(runs, None, data_seeds=data_seeds),
+    }, indent=2)  # fmt: skip
+    print(f"\nwrote {out}")
+
+
+def instance_main(args: argparse.Namespace) -> None:
+    """``--task instance``: TD3D-SV and its online version stream the same frames."""
+    models = {"online": model_from("instance", args.online, "online"),
+              "sv": model_from("instance", args.sv, "sv")}  # fmt: skip
+    kmax = max(args.keyframes) + args.repeats
+    synth = SynthConfig(frames=kmax, speed=(0.05, 0.2))
+    scene = SynthScene.sample(LATENCY_SEED, 0, synth)
+    data_seeds = {"generator": "synthrooms (in memory)", "seed": LATENCY_SEED,
+                  "scenes": {scene.name: {"seed": LATENCY_SEED, "index": 0}},
+                  "config": {"frames": synth.frames, "speed": list(synth.speed)}}  # fmt: skip
+    pre = PreprocessConfig(num_points=args.points)
+    inputs = [collate([preprocess_frame(f, pre)]) for f in scene.frames()]
+    steps = {k: InstanceStep(m) for k, m in models.items()}
+    states = {k: m.new_state() for k, m in models.items()}
+    results, done = {}, 0
+    with torch.no_grad():
+        for k in sorted(args.keyframes):
+            while done < k - 1:
+                for name in models:
+                    steps[name](inputs[done], states[name])
+                done += 1
+            ms: dict[str, list[float]] = {name: [] for name in models}
+            count = {}
+            for _ in range(args.repeats):  # the k-th, (k+1)-th, ... steps, alternating models
+                for name in models:
+                    t0 = time.perf_counter()
+                    count[name] = steps[name](inputs[done], states[name])
+                    ms[name].append(1000 * (time.perf_counter() - t0))
+                done += 1
+            on, sv = statistics.median(ms["online"]), statistics.median(ms["sv"])
+            seg = {n: len(st.seg) for n, st in states.items()}
+            results[k] = {"online_ms": on, "sv_ms": sv, "online_over_sv": on / sv,
+                          "instances": count, "seg_memory_voxels": seg}  # fmt: skip
+    print(f"{'keyframes':>10}{'online ms':>12}{'SV ms':>10}{'online/SV':>11}")
+    for k, r in results.items():
+        print(f"{k:>10}{r['online_ms']:>12.1f}{r['sv_ms']:>10.1f}{r['online_over_sv']:>11.2f}")
+    out = Path(args.out or ROOT / "benchmarks/results/bench_latency_instance.json")
+    runs = [r for r in (args.online, args.sv) if r]
+    atomic_write_json(out, {
+        "benchmark": "latency_instance", "points": args.points, "threads": args.threads,
+        "keyframes": {str(k): v for k, v in results.items()},
+        "checkpoints": {"online": args.online, "sv": args.sv},
         "machine": platform.platform(), "cpu_threads": torch.get_num_threads(),
         "provenance": provenance(runs, None, data_seeds=data_seeds),
     }, indent=2)  # fmt: skip
