@@ -54,6 +54,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in the run folder")
     p.add_argument("--overwrite", action="store_true", help="start again in an existing folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--stop-after", type=int, default=None, metavar="N",
+        help="stop after N steps of this call with a checkpoint (the run keeps its schedule; "
+        "--resume continues it)",
+    )  # fmt: skip
 
 
 def _add_eval(sub: argparse._SubParsersAction) -> None:

@@ -16,14 +16,19 @@ def run_train_command(args: Any) -> int:
     if ctx.is_main:
         _prepare_run_dir(run_dir, args)
     ctx.barrier()
+    stop_after = getattr(args, "stop_after", None)
+    if stop_after is not None and stop_after < 1:
+        raise SystemExit(f"online3d train: --stop-after must be at least 1, got {stop_after}")
     if config.task == "semseg":
         from online3d.train.semseg import train_semseg
 
-        summary = train_semseg(config, run_dir, resume=args.resume, progress=not args.quiet)
+        summary = train_semseg(config, run_dir, resume=args.resume, progress=not args.quiet,
+                               stop_after=stop_after)  # fmt: skip
     elif config.task in ("detection", "instance"):
         from online3d.train.detection import train_detection
 
-        summary = train_detection(config, run_dir, resume=args.resume, progress=not args.quiet)
+        summary = train_detection(config, run_dir, resume=args.resume, progress=not args.quiet,
+                                  stop_after=stop_after)  # fmt: skip
     else:
         raise SystemExit(
             f"online3d train: task {config.task!r} unknown (expected semseg, detection or instance)"

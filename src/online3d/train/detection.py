@@ -233,9 +233,11 @@ def train_detection(
         ]  # fmt: skip
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
-            rng = np.random.default_rng([tc.seed, 4, step])
-            picks = [int(i) for i in rng.choice(len(gts), tc.batch_size)]
-            samples = [scene_crop(gts[i], dc.offline_crop, dc.offline_points, rng) for i in picks]
+            items = ctx.step_items(tc.seed, 4, step, len(gts), tc.batch_size)
+            picks = [i for i, _ in items]
+            rngs = [rng for _, rng in items]
+            samples = [scene_crop(gts[i], dc.offline_crop, dc.offline_points, rng)
+                       for i, rng in items]  # fmt: skip
             targets = [
                 observed_targets(s.instances, gt_boxes[i], dc.min_box_points,
                                  where=f"scene {scenes[i].name}")
@@ -247,7 +249,8 @@ def train_detection(
                     for t, s, i in zip(targets, samples, picks, strict=True)
                 ]
             moved = [
-                augment_with_boxes([s], [t], rng) for s, t in zip(samples, targets, strict=True)
+                augment_with_boxes([s], [t], rng)
+                for s, t, rng in zip(samples, targets, rngs, strict=True)
             ]
             parts = _detection_loss(model, [m[0][0] for m in moved], [m[1][0] for m in moved])
             return parts["total"], _logs(parts, targets)
@@ -269,10 +272,9 @@ def train_detection(
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
-            rng = np.random.default_rng([tc.seed, 2, step])
             samples, targets = [], []
-            for i in rng.choice(len(frames), tc.batch_size):
-                f, t = load(frames.refs[int(i)], rng)
+            for i, rng in ctx.step_items(tc.seed, 2, step, len(frames), tc.batch_size):
+                f, t = load(frames.refs[i], rng)
                 (f,), (t,) = augment_with_boxes([f], [t], rng)
                 samples.append(f)
                 targets.append(t)

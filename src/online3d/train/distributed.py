@@ -10,6 +10,10 @@ only in that each rank's loss is a mean over its own points and that batch-norm 
 train mode are per rank (as with DDP without SyncBatchNorm). Only rank 0 writes logs and
 checkpoints.
 
+Every stage shards this way (stage 0 crops, stage 1 frames, stage 2 clips, the image
+pre-training's frames): each item of a step draws from its own generator, so the samples do
+not depend on the number of ranks.
+
 On a 2-core CPU two single-threaded ranks (batch 1 each) outrun one process with two threads
 on a batch of 2: the sparse layers are too small for a second thread to pay off, a second
 process runs a whole clip of its own (``benchmarks/bench_stage2.py``).
@@ -51,23 +55,31 @@ class DistContext:
         """This rank's share of a step's batch: items ``rank, rank + world, ...``."""
         return list(items)[self.rank :: self.world]
 
+    def step_items(
+        self, seed: int, tag: int, step: int, num_items: int, batch_size: int
+    ) -> list[tuple[int, np.random.Generator]]:
+        """This process's items of a step's batch and the generator each draws from.
+
+        The step's ``batch_size`` items (frames, crops or clips) are chosen from
+        ``(seed, tag, step)`` (the same on every rank); item ``j`` of the batch draws its
+        sampling and augmentation from ``(seed, tag, step, j)``, so it is the same sample
+        whichever rank runs it and however many ranks there are. ``tag`` keeps the phases
+        apart (1 image pre-training, 2 stage 1, 3 stage 2, 4 stage 0).
+
+        Returns:
+            ``[(item index, its generator), ...]`` for this rank.
+        """
+        picks = np.random.default_rng([seed, tag, step]).choice(num_items, batch_size)
+        return [
+            (int(i), np.random.default_rng([seed, tag, step, j]))
+            for j, i in self.shard(list(enumerate(picks)))
+        ]
+
     def step_clips(
         self, seed: int, step: int, num_clips: int, batch_size: int
     ) -> list[tuple[int, np.random.Generator]]:
-        """This process's clips of a stage-2 step and the generator each draws from.
-
-        The step's ``batch_size`` clips are chosen from ``(seed, step)`` (the same on every
-        rank); clip ``j`` of the batch draws its frames' sampling and augmentation from
-        ``(seed, step, j)``, so it is the same clip whichever rank runs it.
-
-        Returns:
-            ``[(clip index into the clip list, its generator), ...]`` for this rank.
-        """
-        picks = np.random.default_rng([seed, 3, step]).choice(num_clips, batch_size)
-        return [
-            (int(i), np.random.default_rng([seed, 3, step, j]))
-            for j, i in self.shard(list(enumerate(picks)))
-        ]
+        """This process's clips of a stage-2 step (:meth:`step_items` with tag 3)."""
+        return self.step_items(seed, 3, step, num_clips, batch_size)
 
     def check_batch(self, batch_size: int, where: str) -> None:
         """Raise unless ``batch_size`` splits evenly over the ranks."""
@@ -140,16 +152,11 @@ def init_distributed(device: str = "cpu") -> DistContext:
 
 
 def setup_training(config: ExperimentConfig) -> DistContext:
-    """What both trainers do first: join the process group (if any), refuse what several
-    processes cannot train yet (stages 0 and 1) and a batch that does not divide, and set
-    this process's share of ``train.num_threads``."""
+    """What both trainers do first: join the process group (if any), refuse a batch that
+    does not divide over the processes, and set this process's share of
+    ``train.num_threads``."""
     tc = config.train
     ctx = init_distributed()
-    if ctx.active and tc.stage != 2:
-        raise ValueError(
-            f"{config.name}: training over several processes supports stage 2 (clips) so far; "
-            "run stage 0 / 1 in one process"
-        )
     ctx.check_batch(tc.batch_size, config.name)
     torch.set_num_threads(ctx.threads(tc.num_threads))
     return ctx

@@ -144,7 +144,10 @@ def run_loop(
     last: dict[str, float] = {}
 
     def checkpoint(finished: bool) -> None:
+        """Rank 0 writes; every rank waits for it, so none reads a half-written state (a
+        resume right after an interruption) or runs ahead."""
         if not ctx.is_main:
+            ctx.barrier()
             return
         pd = phases_done + [phase] if finished else phases_done
         save_run(
@@ -160,6 +163,7 @@ def run_loop(
                 "phases_done": pd,
             },
         )
+        ctx.barrier()
 
     model.train()
     while step < total:

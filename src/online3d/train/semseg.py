@@ -127,9 +127,9 @@ def train_semseg(
         image_params = list(model.image_net.parameters()) + list(model.aux_head.parameters())
 
         def image_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
-            rng = np.random.default_rng([tc.seed, 1, step])
-            refs = [frames.refs[i] for i in rng.choice(len(frames), tc.batch_size)]
-            batch = collate(augment(load_frames(refs, rng), rng))
+            items = ctx.step_items(tc.seed, 1, step, len(frames), tc.batch_size)
+            batch = collate([augment(load_frames([frames.refs[i]], rng), rng)[0]
+                             for i, rng in items])  # fmt: skip
             img, _ = model.image_features(batch, None)
             return point_aux_loss(model, batch, model.aux_head(img), weights), {}
 
@@ -155,11 +155,12 @@ def train_semseg(
         )  # fmt: skip
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
-            rng = np.random.default_rng([tc.seed, 4, step])
-            picks = rng.choice(len(scene_sets), tc.batch_size)
-            samples = [scene_crop(scene_sets[int(i)], dc.offline_crop, dc.offline_points, rng)
-                       for i in picks]  # fmt: skip
-            batch = collate(augment(samples, rng))
+            items = ctx.step_items(tc.seed, 4, step, len(scene_sets), tc.batch_size)
+            batch = collate([
+                augment([scene_crop(scene_sets[i], dc.offline_crop, dc.offline_points, rng)],
+                        rng)[0]
+                for i, rng in items
+            ])  # fmt: skip
             out = model(batch)
             loss = F.cross_entropy(out.logits, _require_labels(batch), weight=weights,
                                    ignore_index=-1)  # fmt: skip
@@ -169,9 +170,9 @@ def train_semseg(
 
         def main_loss(step: int) -> tuple[torch.Tensor, dict[str, float]]:
             keep_frozen_eval()
-            rng = np.random.default_rng([tc.seed, 2, step])
-            refs = [frames.refs[i] for i in rng.choice(len(frames), tc.batch_size)]
-            batch = collate(augment(load_frames(refs, rng), rng))
+            items = ctx.step_items(tc.seed, 2, step, len(frames), tc.batch_size)
+            batch = collate([augment(load_frames([frames.refs[i]], rng), rng)[0]
+                             for i, rng in items])  # fmt: skip
             out = model(batch)
             loss = F.cross_entropy(out.logits, _require_labels(batch), weight=weights,
                                    ignore_index=-1)  # fmt: skip
