@@ -49,7 +49,7 @@ def _rows(new: str, legacy: str | None) -> list[tuple[str, dict[str, Any], dict[
     return out
 
 
-def _online_table(new: str, legacy: str, a: str, b: str) -> str:
+def _online_table(new: str, legacy: str | None, a: str, b: str) -> str:
     rows = _rows(new, legacy)
     cols = list(rows[0][2].keys()) if rows else []
     width = max(len(n) + len(LEGACY_MARK) for n, *_ in rows) + 2
@@ -123,6 +123,26 @@ def memory(path: str = "bench_memory.json") -> str:
         f"bounded: {d['bounded']}; RSS over the second half {d['rss_growth_second_half_mib']:+.0f}"
         f" MiB; commit {d['provenance']['git']['commit'][:10]})"
     )
+    return "\n".join(lines)
+
+
+def online_instance() -> str:
+    return _online_table("online_instance.json", None, "AP@0.25", "AP@0.5").replace(
+        "; † measured in an earlier session: config kept, weights not", ""
+    )
+
+
+def latency_instance() -> str:
+    d = _load("bench_latency_instance.json")
+    lines = ["| keyframes seen | online step | TD3D-SV step | online / SV "
+             "| instances (online / SV) | seg-feats memory voxels |",
+             "|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for k, r in d["keyframes"].items():
+        n, v = r["instances"], r["seg_memory_voxels"]
+        lines.append(
+            f"| {k} | {r['online_ms']:.0f} ms | {r['sv_ms']:.0f} ms | {r['online_over_sv']:.2f} "
+            f"| {n['online']} / {n['sv']} | {v['online']} |"
+        )
     return "\n".join(lines)
 
 
@@ -324,6 +344,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "latency_detection_shipped": latency_detection_shipped,
     "online_semseg": online_semseg,
     "online_detection": online_detection,
+    "online_instance": online_instance,
+    "latency_instance": latency_instance,
     "sv_semseg": sv_semseg,
     "sv_detection": sv_detection,
     "memory": memory,

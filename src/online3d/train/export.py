@@ -51,9 +51,10 @@ def export_run(
     if single_view:
         config = single_view_config(config, src)
     state = load_file(str(src / WEIGHTS_NAME))
+    adapters = (ADAPTER_PREFIX, "detector." + ADAPTER_PREFIX)  # the instance model's too
     out = {}
     for k, v in state.items():
-        if k.startswith(TRAINING_ONLY_PREFIXES) or (single_view and k.startswith(ADAPTER_PREFIX)):
+        if k.startswith(TRAINING_ONLY_PREFIXES) or (single_view and k.startswith(adapters)):
             continue
         out[k] = v.half() if half and v.is_floating_point() else v
     meta = {"exported_from": src.name, "dtype": "float16" if half else "as-is"}
