@@ -8,18 +8,26 @@ from pathlib import Path
 import pytest
 
 from online3d.cli import main
-from online3d.demo import DET_ONLINE_CHECKPOINT, ONLINE_CHECKPOINT, RESULTS_DIR, saved_benchmark
+from online3d.demo import (
+    DET_ONLINE_CHECKPOINT,
+    INST_ONLINE_CHECKPOINT,
+    ONLINE_CHECKPOINT,
+    RESULTS_DIR,
+    saved_benchmark,
+)
+
+SHIPPED = (ONLINE_CHECKPOINT, DET_ONLINE_CHECKPOINT, INST_ONLINE_CHECKPOINT)
 
 REAL = Path(__file__).resolve().parent / "fixtures" / "slambook_dining"
 
 
 def test_shipped_checkpoints_exist():
-    for run in (ONLINE_CHECKPOINT, DET_ONLINE_CHECKPOINT):
+    for run in SHIPPED:
         assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
 
 
 def test_shipped_asset_folders_are_named_after_their_config():
-    for run in (ONLINE_CHECKPOINT, DET_ONLINE_CHECKPOINT):
+    for run in SHIPPED:
         assert json.loads((run / "config.json").read_text())["name"] == run.name
         assert (Path(__file__).resolve().parents[1] / "configs" / f"{run.name}.json").is_file()
 
@@ -36,6 +44,22 @@ def test_run_on_the_real_fixture_writes_png_and_recording(tmp_path):
     assert (out / "stream.rrd").read_bytes()[:4] == b"RRF2"
 
 
+def test_run_with_instances_draws_and_records_them(tmp_path):
+    out = tmp_path / "inst"
+    assert main(["run", "--scannet", str(REAL), "--out", str(out), "--points", "4000",
+                 "--instances", "--quiet"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 5 and "online" in summary["methods"]
+    assert (out / "scene.png").stat().st_size > 10_000
+    from rerun.chunk import RrdReader
+
+    entities = {c.entity_path for c in RrdReader(out / "stream.rrd").stream()}
+    assert "/world/instances" in entities and "/world/instances/boxes" in entities
+    with pytest.raises(SystemExit, match="no instance run"):
+        main(["run", "--scannet", str(REAL), "--out", str(out), "--instances",
+              str(tmp_path / "missing"), "--quiet"])  # fmt: skip
+
+
 def test_demo_scores_online_and_single_view(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--frames", "4", "--points", "3000", "--out", str(out), "--quiet"]) == 0
@@ -43,10 +67,13 @@ def test_demo_scores_online_and_single_view(tmp_path):
     for name in ("online", "single-view"):
         m = summary["methods"][name]
         assert 0.0 <= m["miou"] <= 1.0 and "map25" in m
+    for name in ("online instances", "single-view instances"):
+        m = summary["methods"][name]
+        assert 0.0 <= m["ap25"] <= 1.0 and {"ap", "ap50", "instances"} <= set(m)
     assert (out / "scene.png").is_file() and (out / "stream.rrd").is_file()
     # beside the one scene, the saved benchmark rows of exactly these weights
     saved = summary["saved_benchmark"]
-    assert set(saved) == {"semseg", "detection"}
+    assert set(saved) == {"semseg", "detection", "instance"}
     for task, v in saved.items():
         table = json.loads((RESULTS_DIR / f"online_{task}.json").read_text())
         name, mean = v["online"]

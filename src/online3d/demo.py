@@ -156,17 +156,19 @@ def _panels(
     instance_panels = []
     for name, p in perceivers.items():
         s = p.scene()
-        if p.model is None and p.instances is not None:  # an instance model: by instance
+        if p.instances is not None:  # coloured by instance (a panel of its own)
             keep = s.instance_scores >= box_threshold
             ids = np.where(s.instance_ids >= 0, s.instance_ids, len(keep))
             shown = np.append(keep, False)[ids]
             instance_panels.append(ScenePanel(
-                name, s.points, colors=colorize_instances(np.where(shown, ids, -1)),
+                name if p.model is None else f"{name} instances", s.points,
+                colors=colorize_instances(np.where(shown, ids, -1)),
                 camera_path=camera, boxes=s.instance_boxes[keep],
                 box_classes=s.instance_classes[keep], box_scores=s.instance_scores[keep],
-                text=texts.get(name),
+                text=texts.get(name) if p.model is None else None,
             ))  # fmt: skip
-            continue
+            if p.model is None:
+                continue
         keep = s.box_scores >= box_threshold
         labels = s.labels if p.model is not None else None
         rgb = None if labels is not None else (s.colors * 255).clip(0, 255).astype(np.uint8)
@@ -180,6 +182,7 @@ def _panels(
                 boxes=s.boxes[keep] if p.detector is not None else None,
                 box_classes=s.box_classes[keep] if p.detector is not None else None,
                 box_scores=s.box_scores[keep] if p.detector is not None else None,
+                # (with an instance model its boxes are drawn in the instance panel)
                 text=texts.get(name),
             )  # fmt: skip
         )

@@ -81,6 +81,15 @@ def test_stage2_adapters_only_moves_only_the_adapters(data_root: Path, tmp_path:
     assert online.online and not inner.online and not online.training
     sd = inner.state_dict()
     assert all(torch.equal(sd[k], before[k]) for k in before if "num_batches_tracked" not in k)
+    # the shipped form: fp16 online checkpoint, and TD3D-SV exported out of it
+    from online3d.train.export import export_run
+
+    export_run(tmp_path / "online", tmp_path / "asset")
+    export_run(tmp_path / "asset", tmp_path / "sv_copy", single_view=True)
+    copy, _ = load_instance_segmenter(tmp_path / "sv_copy")
+    assert not copy.online
+    assert not any(k.startswith("detector.adapters.") for k in load_file(
+        str(tmp_path / "sv_copy" / "model.safetensors")))  # fmt: skip
 
 
 def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: Path):
@@ -92,6 +101,7 @@ def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: 
         threads=1, quiet=True, append=False, columns=["1 seq", "len 5"],
     )  # fmt: skip
     assert run_instance_benchmark_command(ns) == 0
+    assert (tmp_path / "res" / "inst.png").is_file() and (tmp_path / "res" / "inst_ap50.png").is_file()
     data = json.loads((tmp_path / "res" / "inst.json").read_text())
     assert data["task"] == "instance" and data["columns"] == ["1 seq", "len 5"]
     res = data["results"]["TD3D-SV"]["1 seq"]

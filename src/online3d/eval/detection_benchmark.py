@@ -204,7 +204,8 @@ def save_json_result(
     return result
 
 
-def _plot(result: dict[str, Any], key: str, path: Path) -> None:
+def plot_result(result: dict[str, Any], key: str, path: Path) -> None:
+    """One benchmark metric as a PNG (a line per method over the columns)."""
     from online3d.viz.plots import plot_benchmark
 
     def pct(x: float | None) -> float | None:
@@ -233,7 +234,7 @@ def run_detection_benchmark_command(args: Any) -> int:
     )
     png25 = out.with_suffix(".png")
     png50 = out.with_name(out.name + "_map50.png")
-    _plot(result, "mAP@0.25", png25)
-    _plot(result, "mAP@0.5", png50)
+    plot_result(result, "mAP@0.25", png25)
+    plot_result(result, "mAP@0.5", png50)
     print(f"wrote {out.with_suffix('.json')}, {png25} and {png50}")
     return 0

@@ -31,7 +31,7 @@ from online3d.eval.benchmark import (
     read_for_append,
     select_settings,
 )
-from online3d.eval.detection_benchmark import format_pair_table, save_json_result
+from online3d.eval.detection_benchmark import format_pair_table, plot_result, save_json_result
 from online3d.eval.detection_eval import json_safe
 from online3d.eval.instance import InstanceEvaluator
 from online3d.eval.instance_eval import (
@@ -145,8 +145,12 @@ def run_instance_benchmark_command(args: Any) -> int:
         progress=not args.quiet, command=getattr(args, "command_line", None),
         columns=getattr(args, "columns", None),
     )  # fmt: skip
-    save_json_result(
+    result = save_json_result(
         out, json_safe(result), earlier, digest, args.append, format_instance_benchmark
     )
-    print(f"wrote {out.with_suffix('.json')}")
+    png25 = out.with_suffix(".png")
+    png50 = out.with_name(out.name + "_ap50.png")
+    plot_result(result, "AP@0.25", png25)
+    plot_result(result, "AP@0.5", png50)
+    print(f"wrote {out.with_suffix('.json')}, {png25} and {png50}")
     return 0
