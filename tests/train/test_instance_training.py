@@ -101,7 +101,8 @@ def test_instance_benchmark_command_on_a_trained_run(data_root: Path, tmp_path: 
         threads=1, quiet=True, append=False, columns=["1 seq", "len 5"],
     )  # fmt: skip
     assert run_instance_benchmark_command(ns) == 0
-    assert (tmp_path / "res" / "inst.png").is_file() and (tmp_path / "res" / "inst_ap50.png").is_file()
+    res_dir = tmp_path / "res"
+    assert (res_dir / "inst.png").is_file() and (res_dir / "inst_ap50.png").is_file()
     data = json.loads((tmp_path / "res" / "inst.json").read_text())
     assert data["task"] == "instance" and data["columns"] == ["1 seq", "len 5"]
     res = data["results"]["TD3D-SV"]["1 seq"]
