@@ -40,7 +40,13 @@ def test_a_changed_figure_is_caught(renderer):
 
 
 @pytest.mark.parametrize(
-    "name", ["online_semseg.json", "online_detection.json", "budget_detection.json"]
+    "name",
+    [
+        "online_semseg.json",
+        "online_detection.json",
+        "online_instance.json",
+        "budget_detection.json",
+    ],
 )
 def test_every_benchmark_row_has_provenance(name):
     d = json.loads((RESULTS / name).read_text())
