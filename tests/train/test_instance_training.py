@@ -55,11 +55,16 @@ def _log(run: Path) -> list[dict]:
 
 def test_stage1_lowers_the_loss_and_trains_the_mask_stage(data_root: Path, tmp_path: Path):
     torch.manual_seed(0)
-    train_detection(_config(data_root), tmp_path / "sv", progress=False)
+    train_detection(_config(data_root, steps=30), tmp_path / "sv", progress=False)
     log = [r for r in _log(tmp_path / "sv") if "loss" in r]
-    loss = [r["loss"] for r in log]
-    assert sum(loss[-3:]) < 0.8 * sum(loss[:3]), loss
-    assert any(r.get("rois", 0) > 0 and r.get("mask", 0) > 0 for r in log)
+    # steps whose samples give the head no positive location are background-only (loss near
+    # 0): compare the detection losses of the steps with positives, and the mask loss of the
+    # steps with training ROIs (proposals appear once the boxes overlap their GT)
+    det = [r["cls"] + r["box"] + r["centerness"] for r in log if r["box"] > 0]
+    assert len(det) >= 6, log
+    assert sum(det[-3:]) < 0.85 * sum(det[:3]), det
+    mask = [r["mask"] for r in log if r["rois"] > 0]
+    assert len(mask) >= 3 and mask[-1] < 0.5 * mask[0], mask
 
 
 def test_stage2_adapters_only_moves_only_the_adapters(data_root: Path, tmp_path: Path):
