@@ -94,6 +94,16 @@ def step_fn(task: str, model):
     return lambda b, state=None: model.predict(model(b, state))
 
 
+def timed_stream(args: argparse.Namespace) -> tuple[SynthScene, dict]:
+    """The timed SynthRooms stream (enough keyframes for every timed step) and its seeds."""
+    synth = SynthConfig(frames=max(args.keyframes) + args.repeats, speed=(0.05, 0.2))
+    scene = SynthScene.sample(LATENCY_SEED, 0, synth)
+    data_seeds = {"generator": "synthrooms (in memory)", "seed": LATENCY_SEED,
+                  "scenes": {scene.name: {"seed": LATENCY_SEED, "index": 0}},
+                  "config": {"frames": synth.frames, "speed": list(synth.speed)}}  # fmt: skip
+    return scene, data_seeds
+
+
 def timed(fn, repeats: int) -> float:
     ts = []
     for _ in range(repeats):
@@ -122,12 +132,7 @@ def main() -> None:
     online_model = model_from(t, args.online, "online")
     online, sv = step_fn(t, online_model), step_fn(t, model_from(t, args.sv, "sv"))
     offline = step_fn(t, model_from(t, args.offline, "offline"))
-    kmax = max(args.keyframes) + args.repeats
-    synth = SynthConfig(frames=kmax, speed=(0.05, 0.2))
-    scene = SynthScene.sample(LATENCY_SEED, 0, synth)
-    data_seeds = {"generator": "synthrooms (in memory)", "seed": LATENCY_SEED,
-                  "scenes": {scene.name: {"seed": LATENCY_SEED, "index": 0}},
-                  "config": {"frames": synth.frames, "speed": list(synth.speed)}}  # fmt: skip
+    scene, data_seeds = timed_stream(args)
     pre = PreprocessConfig(num_points=args.points)
     inputs: list[FrameInput] = [preprocess_frame(f, pre) for f in scene.frames()]
     rows = []
@@ -191,12 +196,7 @@ def instance_main(args: argparse.Namespace) -> None:
     """``--task instance``: TD3D-SV and its online version stream the same frames."""
     models = {"online": model_from("instance", args.online, "online"),
               "sv": model_from("instance", args.sv, "sv")}  # fmt: skip
-    kmax = max(args.keyframes) + args.repeats
-    synth = SynthConfig(frames=kmax, speed=(0.05, 0.2))
-    scene = SynthScene.sample(LATENCY_SEED, 0, synth)
-    data_seeds = {"generator": "synthrooms (in memory)", "seed": LATENCY_SEED,
-                  "scenes": {scene.name: {"seed": LATENCY_SEED, "index": 0}},
-                  "config": {"frames": synth.frames, "speed": list(synth.speed)}}  # fmt: skip
+    scene, data_seeds = timed_stream(args)
     pre = PreprocessConfig(num_points=args.points)
     inputs = [collate([preprocess_frame(f, pre)]) for f in scene.frames()]
     steps = {k: InstanceStep(m) for k, m in models.items()}
