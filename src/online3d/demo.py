@@ -48,6 +48,25 @@ DEMO_SPEED = (0.05, 0.2)
 """Camera metres per frame of the demo stream: keyframe spacing, as the training data."""
 
 
+def _on_fused(fused_keys: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+              fill: int) -> torch.Tensor:  # fmt: skip
+    """``values`` of the sorted voxel ``keys`` looked up at the fused voxels (``fill`` where a
+    fused voxel has no entry)."""
+    if len(keys) == 0:
+        return torch.full_like(fused_keys, fill)
+    pos = torch.searchsorted(keys, fused_keys).clamp(max=len(keys) - 1)
+    return torch.where(keys[pos] == fused_keys, values[pos], torch.full_like(pos, fill))
+
+
+def _semantic_truth(perceiver: OnlinePerceiver, inputs: list) -> torch.Tensor:
+    if any(x.labels is None for x in inputs):
+        raise ValueError("frames without semantic labels have no ground truth")
+    pts = torch.cat([x.points for x in inputs])
+    labs = torch.cat([x.labels for x in inputs])
+    keys, gt = voxel_ground_truth(pts, labs, perceiver.fusion.voxel_size, len(SCANNET20))
+    return _on_fused(perceiver.fusion.keys, keys, gt, -1)
+
+
 def observed_ground_truth(
     perceiver: OnlinePerceiver, frames: list[Frame]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -57,16 +76,7 @@ def observed_ground_truth(
     deterministic for a given frame).
     """
     inputs = [preprocess_frame(f, perceiver.preprocess) for f in frames]
-    if any(x.labels is None for x in inputs):
-        raise ValueError("frames without semantic labels have no ground truth")
-    pts = torch.cat([x.points for x in inputs])
-    labs = torch.cat([x.labels for x in inputs])  # type: ignore[misc]
-    keys, gt = voxel_ground_truth(pts, labs, perceiver.fusion.voxel_size, len(SCANNET20))
-    fused_keys = perceiver.fusion.keys
-    pos = torch.searchsorted(keys, fused_keys).clamp(max=len(keys) - 1)
-    hit = keys[pos] == fused_keys
-    out = torch.where(hit, gt[pos], torch.full_like(pos, -1))
-    return out.numpy(), perceiver.fusion.points().numpy()
+    return _semantic_truth(perceiver, inputs).numpy(), perceiver.fusion.points().numpy()
 
 
 def observed_instance_truth(
@@ -82,16 +92,14 @@ def observed_instance_truth(
     inst = torch.cat([x.instances for x in inputs])  # type: ignore[misc]
     keys = coords_to_keys(torch.floor(pts / perceiver.fusion.voxel_size).to(torch.int64))
     uk, inv = torch.unique(keys, return_inverse=True)
-    ids = voxel_instances(inv, inst.to(torch.int64), len(uk))
-    fused = perceiver.fusion.keys
-    pos = torch.searchsorted(uk, fused).clamp(max=max(len(uk) - 1, 0))
-    hit = uk[pos] == fused if len(uk) else torch.zeros(len(fused), dtype=torch.bool)
-    out = torch.where(hit, ids[pos] if len(uk) else 0, torch.zeros_like(fused))
-    sem, _ = observed_ground_truth(perceiver, frames)
+    ids = _on_fused(
+        perceiver.fusion.keys, uk, voxel_instances(inv, inst.to(torch.int64), len(uk)), 0
+    )
+    sem = _semantic_truth(perceiver, inputs).numpy()
     cls = np.full(len(sem), -1, dtype=np.int64)
     ok = sem >= 0
     cls[ok] = SEMANTIC_TO_OBJECT[sem[ok]]
-    return out.numpy(), cls
+    return ids.numpy(), cls
 
 
 def stream(
