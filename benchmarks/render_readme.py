@@ -304,20 +304,62 @@ def oracle_detection() -> str:
     return "\n".join(lines)
 
 
-def budget_detection() -> str:
-    """Rows of one stage-2 budget (seeds, recipes, ablations) on the whole-stream column."""
-    d = _load("budget_detection.json")
+def _budget(path: str, a: str, b: str) -> str:
+    """Rows of one stage-2 budget (seeds, recipes, ablations), a row per method with its run."""
+    d = _load(path)
     cols = d["columns"]
     lines = [
-        "| row | config | " + " | ".join(f"mAP@0.25 / mAP@0.5 {c}" for c in cols) + " |",
+        "| row | run | " + " | ".join(f"{a} / {b} {c}" for c in cols) + " |",
         "|---|---|" + "---|" * len(cols),
     ]
     for m in d["methods"]:
         res = d["results"][m["name"]]
         cfg = Path(m["run"]).name
-        cells = " | ".join(f"{_pct(res[c]['mAP@0.25'])} / {_pct(res[c]['mAP@0.5'])}" for c in cols)
+        cells = " | ".join(f"{_pct(res[c][a])} / {_pct(res[c][b])}" for c in cols)
         lines.append(f"| {m['name']} | `{cfg}` | {cells} |")
     return "\n".join(lines)
+
+
+def budget_detection() -> str:
+    return _budget("budget_detection.json", "mAP@0.25", "mAP@0.5")
+
+
+def budget_semseg() -> str:
+    return _budget("budget_semseg.json", "mIoU", "mAcc")
+
+
+LOOKALIKE_CLASSES = (
+    "desk", "counter", "cabinet", "bookshelf", "refrigerator", "door", "window", "picture"
+)  # fmt: skip
+"""The look-alike groups' classes that occur in the validation scenes (no table does)."""
+
+
+def lookalike_semseg() -> str:
+    """Look-alike rows (their own models and data) beside the normal-data rows, whole streams:
+    mIoU / mAcc and the IoU of the classes of the three look-alike groups."""
+    rows = [
+        ("look-alike", n, r["1 seq"]) for n, r in _load("lookalike_semseg.json")["results"].items()
+    ]
+    rows += [("normal", n, r["1 seq"]) for n, r in _load("online_semseg.json")["results"].items()]
+    legacy = _load("legacy/online_semseg_stop8.json")["results"]
+    rows += [("normal", n + LEGACY_MARK, r["1 seq"]) for n, r in legacy.items() if "offline" in n]
+    head = ["data", "row", "mIoU / mAcc", *LOOKALIKE_CLASSES]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for data, name, res in rows:
+        cells = [_pct(res["IoU"][c]) for c in LOOKALIKE_CLASSES]
+        lines.append(f"| {data} | {name} | {_pct(res['mIoU'])} / {_pct(res['mAcc'])} | "
+                     + " | ".join(cells) + " |")  # fmt: skip
+    lines += ["", "(whole streams of the 6 validation scenes, %; the class columns are IoU; "
+              "† an earlier session's run)"]  # fmt: skip
+    return "\n".join(lines)
+
+
+def val12_semseg() -> str:
+    return _online_table("val12_semseg.json", None, "mIoU", "mAcc")
+
+
+def val12_detection() -> str:
+    return _online_table("val12_detection.json", None, "mAP@0.25", "mAP@0.5")
 
 
 def _curve(path: str, metric: str) -> str:
@@ -346,6 +388,10 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_detection": curve_detection,
     "curve_semseg": curve_semseg,
     "budget_detection": budget_detection,
+    "budget_semseg": budget_semseg,
+    "lookalike_semseg": lookalike_semseg,
+    "val12_semseg": val12_semseg,
+    "val12_detection": val12_detection,
     "oracle_detection": oracle_detection,
     "memory_scene_cap": memory_scene_cap,
     "synth": synth,
