@@ -59,7 +59,8 @@ def _online_table(new: str, legacy: str | None, a: str, b: str) -> str:
         label = name + (LEGACY_MARK if leg else "")
         cells = "".join(f"{_pct(res[c][a]) + ' / ' + _pct(res[c][b]):>14}" for c in cols)
         lines.append(label.ljust(width) + cells)
-    lines.append(f"({a} / {b}, %; † measured in an earlier session: config kept, weights not)")
+    mark = "; † measured in an earlier session: config kept, weights not" if legacy else ""
+    lines.append(f"({a} / {b}, %{mark})")
     lines.append("```")
     return "\n".join(lines)
 
@@ -127,9 +128,7 @@ def memory(path: str = "bench_memory.json") -> str:
 
 
 def online_instance() -> str:
-    return _online_table("online_instance.json", None, "AP@0.25", "AP@0.5").replace(
-        "; † measured in an earlier session: config kept, weights not", ""
-    )
+    return _online_table("online_instance.json", None, "AP@0.25", "AP@0.5")
 
 
 def latency_instance() -> str:
