@@ -342,7 +342,7 @@ def _run_sequence(args: argparse.Namespace) -> int:
 
     import torch
 
-    from online3d.data.readers import detect_format, open_sequence
+    from online3d.data.readers import detect_format, gravity_record, open_sequence
     from online3d.demo import _print_summary, run_perception
     from online3d.fileio import atomic_write_json
     from online3d.live.session import is_live, run_live_command
@@ -353,7 +353,7 @@ def _run_sequence(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     kwargs = {"keyframe_interval": args.keyframe_interval} if args.keyframe_interval > 1 else {}
     reader = open_sequence(args.input, gravity=args.gravity, **kwargs)
-    gravity = _gravity_record(reader, args.gravity, detect_format(args.input))
+    gravity = gravity_record(reader, args.gravity, detect_format(args.input))
     if not args.quiet:
         print(f"gravity: {gravity['description']}")
     perceivers = load_run_perceivers(args)
@@ -365,38 +365,6 @@ def _run_sequence(args: argparse.Namespace) -> int:
     atomic_write_json(out / "summary.json", summary)  # run_perception's, plus the transform
     _print_summary(summary, out)
     return 0
-
-
-def _gravity_record(reader: object, mode: str, fmt: str) -> dict:
-    """The ``gravity`` entry of a run's summary.json: mode, whether the poses were aligned,
-    the 4x4 ``T_align`` (identity when not) and the estimate's details."""
-    from online3d.data.readers import GravityAligned
-
-    if not isinstance(reader, GravityAligned):
-        why = "--gravity off" if mode == "off" else f"auto: {fmt} worlds are taken as z-up"
-        return {
-            "mode": mode,
-            "applied": False,
-            "T_align": [[float(i == j) for j in range(4)] for i in range(4)],
-            "description": f"not aligned ({why}); scene in the sequence's own world frame",
-        }
-    record: dict = {"mode": mode, "applied": True}
-    est = reader.estimate
-    if est is not None:
-        record.update(est.to_dict())
-        floor = "floor at z = 0" if est.floor_height is not None else "no floor found"
-        desc = (
-            f"aligned from {est.frames} frame(s) by {est.method} "
-            f"({est.support} supporting normals, {est.prior_angle_deg:.1f} deg from the "
-            f"cameras' up, {floor}); scene in the aligned world (T_align @ T_wc)"
-        )
-        if est.note:
-            desc += f"; {est.note}"
-    else:
-        desc = "aligned with a given transform"
-    record["T_align"] = [[float(v) for v in row] for row in reader.T_align]
-    record["description"] = desc
-    return record
 
 
 if __name__ == "__main__":

@@ -340,7 +340,8 @@ def test_open_sequence_gravity_policy(synth_scans, synth_frames, tmp_path):
 
 
 def test_run_command_records_the_transform(synth_scans):
-    from online3d.cli import _gravity_record, build_parser
+    from online3d.cli import build_parser
+    from online3d.data.readers import gravity_record
 
     args = build_parser().parse_args(["run", "--input", "x", "--gravity", "on"])
     assert args.gravity == "on"
@@ -348,9 +349,9 @@ def test_run_command_records_the_transform(synth_scans):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["run", "--input", "x", "--gravity", "maybe"])
     on = open_sequence(REAL, gravity="on", load_labels=False)
-    rec = _gravity_record(on, "on", "scannet")
+    rec = gravity_record(on, "on", "scannet")
     assert rec["applied"] and rec["method"] == METHOD_NORMALS
     np.testing.assert_allclose(rec["T_align"], on.T_align)
     assert "aligned from 5 frame(s)" in rec["description"]
-    off = _gravity_record(open_sequence(synth_scans[0], load_labels=False), "auto", "scannet")
+    off = gravity_record(open_sequence(synth_scans[0], load_labels=False), "auto", "scannet")
     assert not off["applied"] and off["T_align"] == np.eye(4).tolist()

@@ -90,8 +90,8 @@ def _run_live(
 ) -> int:
     import torch
 
-    from online3d.cli import _gravity_record, load_run_perceivers
-    from online3d.data.readers import GravityAligned
+    from online3d.cli import load_run_perceivers
+    from online3d.data.readers import GravityAligned, gravity_record
     from online3d.demo import _print_summary, run_perception
     from online3d.fileio import atomic_write_json
     from online3d.viz.live import viewer_sinks
@@ -116,7 +116,7 @@ def _run_live(
             raise SystemExit("interrupted before the first keyframes: nothing to show") from None
         except ValueError as e:
             raise SystemExit(f"{name}: no frame could be posed ({e}); {stats.to_dict()}") from e
-    gravity = _gravity_record(frames, args.gravity, "live")
+    gravity = gravity_record(frames, args.gravity, "live")
     if not args.quiet:
         print(f"gravity: {gravity['description']}")
     out = Path(args.out)

@@ -4,7 +4,7 @@ and of ScanNet / SceneNN scene ground truth. Every reader yields validated
 the reader from the path, and :class:`GravityAligned` for streams whose world frame is not
 z-up."""
 
-from online3d.data.readers.aligned import GravityAligned
+from online3d.data.readers.aligned import GravityAligned, gravity_record
 from online3d.data.readers.common import Reader, ReaderError
 from online3d.data.readers.detect import (
     GRAVITY_AUTO,
@@ -39,6 +39,7 @@ __all__ = [
     "TumReader",
     "detect_format",
     "gravity_enabled",
+    "gravity_record",
     "load_scannet_scene",
     "load_scenenn_scene",
     "open_sequence",

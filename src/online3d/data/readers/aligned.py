@@ -164,3 +164,33 @@ class GravityAligned(Reader):
     def __repr__(self) -> str:
         method = self.estimate.method if self.estimate is not None else "given"
         return f"GravityAligned({self.source!r}, method={method!r})"
+
+
+def gravity_record(reader: object, mode: str, fmt: str) -> dict[str, Any]:
+    """The ``gravity`` entry of a run's summary.json: mode, whether the poses were aligned,
+    the 4x4 ``T_align`` (identity when not) and the estimate's details."""
+    if not isinstance(reader, GravityAligned):
+        why = "--gravity off" if mode == "off" else f"auto: {fmt} worlds are taken as z-up"
+        return {
+            "mode": mode,
+            "applied": False,
+            "T_align": [[float(i == j) for j in range(4)] for i in range(4)],
+            "description": f"not aligned ({why}); scene in the sequence's own world frame",
+        }
+    record: dict[str, Any] = {"mode": mode, "applied": True}
+    est = reader.estimate
+    if est is not None:
+        record.update(est.to_dict())
+        floor = "floor at z = 0" if est.floor_height is not None else "no floor found"
+        desc = (
+            f"aligned from {est.frames} frame(s) by {est.method} "
+            f"({est.support} supporting normals, {est.prior_angle_deg:.1f} deg from the "
+            f"cameras' up, {floor}); scene in the aligned world (T_align @ T_wc)"
+        )
+        if est.note:
+            desc += f"; {est.note}"
+    else:
+        desc = "aligned with a given transform"
+    record["T_align"] = [[float(v) for v in row] for row in reader.T_align]
+    record["description"] = desc
+    return record
