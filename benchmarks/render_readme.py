@@ -336,9 +336,8 @@ LOOKALIKE_CLASSES = (
 def lookalike_semseg() -> str:
     """Look-alike rows (their own models and data) beside the normal-data rows, whole streams:
     mIoU / mAcc and the IoU of the classes of the three look-alike groups."""
-    rows = [
-        ("look-alike", n, r["1 seq"]) for n, r in _load("lookalike_semseg.json")["results"].items()
-    ]
+    la = _load("lookalike_semseg.json")
+    rows = [("look-alike", n, r["1 seq"]) for n, r in la["results"].items()]
     rows += [("normal", n, r["1 seq"]) for n, r in _load("online_semseg.json")["results"].items()]
     legacy = _load("legacy/online_semseg_stop8.json")["results"]
     rows += [("normal", n + LEGACY_MARK, r["1 seq"]) for n, r in legacy.items() if "offline" in n]
@@ -348,8 +347,8 @@ def lookalike_semseg() -> str:
         cells = [_pct(res["IoU"][c]) for c in LOOKALIKE_CLASSES]
         lines.append(f"| {data} | {name} | {_pct(res['mIoU'])} / {_pct(res['mAcc'])} | "
                      + " | ".join(cells) + " |")  # fmt: skip
-    lines += ["", "(whole streams of the 6 validation scenes, %; the class columns are IoU; "
-              "† an earlier session's run)"]  # fmt: skip
+    lines += ["", f"(whole streams of the {len(la['scenes'])} validation scenes, %; the class "
+              "columns are IoU; † an earlier session's run)"]  # fmt: skip
     return "\n".join(lines)
 
 

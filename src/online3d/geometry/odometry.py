@@ -251,7 +251,7 @@ class RGBDOdometry:
         pts, pix = backproject_depth(depth, frame.K)  # (N, 3) float32, camera metres
         grid = point_grid(pts, pix, depth.shape)
         structure = structure_of_grid(grid, cfg.structure_columns)
-        lost = self.failures >= cfg.lost_after
+        lost = self.lost
         need = cfg.min_structure_start if self._last is None else cfg.min_structure
         need = max(need, cfg.relocalise_structure) if lost else need
         if structure < need:
@@ -316,7 +316,7 @@ class RGBDOdometry:
         fraction = depth_agreement(world, grid, K, T_last, cfg.inlier_distance, cfg.inlier_per_m2)
         # once lost, the last good frame may be far: a pose slid along a wall can agree with
         # it as well as a right one does, so re-localising asks for more agreement
-        lost = self.failures >= cfg.lost_after
+        lost = self.lost
         need = cfg.relocalise_inlier_fraction if lost else cfg.min_inlier_fraction
         if fraction < need:
             what = "re-localisation inliers" if lost else "registration inliers"

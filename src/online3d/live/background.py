@@ -46,7 +46,6 @@ class BackgroundFrames(Generic[T]):
         self._items, self._drop = items, drop_oldest
         self._q: queue.Queue = queue.Queue(maxsize=maxsize)
         self._stop = threading.Event()
-        self._lock = threading.Lock()
         self.dropped = 0
         self._thread: threading.Thread | None = None
 
@@ -61,13 +60,12 @@ class BackgroundFrames(Generic[T]):
                     self._q.put(item, timeout=0.1)
                 return True
             except queue.Full:
-                if drop:
-                    with self._lock:
-                        try:
-                            self._q.get_nowait()
-                            self.dropped += 1
-                        except queue.Empty:
-                            pass
+                if drop:  # only this worker drops and counts, so no lock is needed
+                    try:
+                        self._q.get_nowait()
+                        self.dropped += 1
+                    except queue.Empty:  # the consumer emptied it meanwhile
+                        pass
         return False
 
     def _work(self) -> None:
