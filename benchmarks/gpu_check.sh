@@ -1,27 +1,34 @@
 #!/usr/bin/env bash
-# One-call GPU check (issue 13): on a machine with an NVIDIA GPU, in a few minutes,
-#   1. makes a venv beside the repo (.venv-gpu) that sees the machine's CUDA torch (or installs
-#      one from the registry), installs online3d into it without its CPU pins and the CUDA
-#      build of spconv (the first of spconv-cu126 / cu124 / cu121 / cu120 that runs a CUDA
-#      sparse convolution; GPU_CHECK_WHEELS=DIR installs from wheels in DIR, offline);
-#   2. runs the CUDA-marked tests (pytest -m gpu);
+# One-call GPU check: on a machine with a CUDA (or ROCm) GPU and its own torch, in at most
+# GPU_CHECK_SECONDS (480) seconds, and with no registry needed,
+#   1. takes the machine's python and torch as they are (never installs torch), and installs
+#      into a folder of its own (WORK/site, put on PYTHONPATH with the repo's src/) only the
+#      wheels the core lacks there: spconv-triton (the GPU sparse backend where spconv's CUDA
+#      build is not installed), plyfile, tqdm, safetensors; from GPU_CHECK_WHEELS=DIR
+#      (made beforehand by benchmarks/gpu_wheels.sh DIR where a registry is reachable), else
+#      downloaded by gpu_wheels.sh now;
+#   2. runs the GPU tests (tests/sparse/test_cuda_parity.py: every layer type, forward and
+#      backward, against the CPU path, under the active backend and under spconv-triton);
 #   3. trains GPU_CHECK_STEPS (100) steps of each SynthRooms config, stage 1 and stage 2 of
 #      every task, on the GPU with bf16 autocast, on a small generated SynthRooms set;
 #   4. runs a 1-GPU torchrun job (stage 1, 20 steps) and evaluates its run folder;
 #   5. times the online step and the single-view step of every task at 20k points
 #      (benchmarks/bench_device_step.py: frames per second and their ratio);
-# and writes everything to one JSON (GPU_CHECK_OUT, default benchmarks/results/gpu_check.json).
-# Without a CUDA GPU it stops at once with exit code 2 and says so.
+# and writes everything to one JSON (GPU_CHECK_OUT, default benchmarks/results/gpu_check.json):
+# the GPU, torch, the sparse backend, each step's seconds and exit code. A step is cut at the
+# time left (exit code 124) so that the JSON always comes. Without a GPU it stops at once with
+# exit code 2 and says so.
 #
-#   bash benchmarks/gpu_check.sh
+#   GPU_CHECK_WHEELS=DIR bash benchmarks/gpu_check.sh        (offline)
+#   bash benchmarks/gpu_check.sh                             (downloads the few wheels)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
 OUT=${GPU_CHECK_OUT:-$ROOT/benchmarks/results/gpu_check.json}
 WORK=${GPU_CHECK_WORK:-$(mktemp -d /tmp/online3d_gpu_check.XXXXXX)}
 STEPS=${GPU_CHECK_STEPS:-100}
-VENV=${GPU_CHECK_VENV:-$ROOT/.venv-gpu}
-PYTHON=${PYTHON:-python3}
+BUDGET=${GPU_CHECK_SECONDS:-480}
+PY=${PYTHON:-python3}
 T0=$SECONDS
 mkdir -p "$WORK"
 STEPS_TSV="$WORK/steps.tsv"
@@ -29,73 +36,82 @@ STEPS_TSV="$WORK/steps.tsv"
 
 log() { echo "[gpu_check $((SECONDS - T0)) s] $*"; }
 
-if ! command -v nvidia-smi > /dev/null 2>&1 || ! nvidia-smi -L > /dev/null 2>&1; then
-    echo "gpu_check: no NVIDIA GPU here (nvidia-smi is missing or lists no device);" \
-        "run this on a machine with a CUDA GPU and its driver" >&2
+if nvidia-smi -L > /dev/null 2>&1; then
+    log "GPU: $(nvidia-smi -L | head -1)"
+elif rocm-smi --showproductname > /dev/null 2>&1; then
+    log "GPU: $(rocm-smi --showproductname | grep -m1 -i 'card series' || echo ROCm)"
+else
+    echo "gpu_check: no NVIDIA GPU here (nvidia-smi is missing or lists no device) and no" \
+        "ROCm one (rocm-smi); run this on a machine with a CUDA or ROCm GPU and its driver" >&2
     exit 2
 fi
-log "GPU: $(nvidia-smi -L | head -1)"
 
-# --- 1. the venv -------------------------------------------------------------------------
-PIP_SRC=()
-if [ -n "${GPU_CHECK_WHEELS:-}" ]; then
-    PIP_SRC=(--no-index --find-links "$GPU_CHECK_WHEELS")
-fi
-if [ ! -x "$VENV/bin/python" ]; then
-    log "making $VENV (with the system's site packages, for a CUDA torch already installed)"
-    "$PYTHON" -m venv --system-site-packages "$VENV" || exit 1
-fi
-PY="$VENV/bin/python"
-pip_q() { "$PY" -m pip install --quiet --disable-pip-version-check "${PIP_SRC[@]}" "$@"; }
-if ! "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)" 2> /dev/null; then
-    log "no CUDA torch in the venv: installing torch from the registry (a CUDA build)"
-    pip_q torch || { echo "gpu_check: could not install a CUDA torch" >&2; exit 1; }
-fi
-# online3d without its CPU pins (torch==2.13.0 CPU, spconv CPU wheel); its other needs
-pip_q --no-deps -e . || exit 1
-pip_q "numpy>=1.26" "scipy>=1.11" "pillow>=10" "tqdm>=4.66" "safetensors>=0.4" \
-    "plyfile>=1.0" "matplotlib>=3.8" "rerun-sdk>=0.20" "pytest>=8" || exit 1
-spconv_cuda_ok() {
-    "$PY" - << 'EOF' 2> /dev/null
-import torch
-from online3d.sparse import SparseConvTensor, SubMConv3d
-from online3d.train.device import spconv_has_cuda
-assert spconv_has_cuda()
-idx = torch.tensor([[0, 1, 1, 1], [0, 1, 2, 1]], dtype=torch.int32, device="cuda")
-x = SparseConvTensor(torch.ones(2, 4, device="cuda"), idx, [4, 4, 4], 1)
-y = SubMConv3d(4, 8, 3).cuda()(x)
-torch.cuda.synchronize()
-assert y.features.shape == (2, 8)
-EOF
-}
-SPCONV=""
-if spconv_cuda_ok; then
-    SPCONV=$("$PY" -m pip list 2> /dev/null | awk '/^spconv/ {print $1 "==" $2; exit}')
-else
-    "$PY" -m pip uninstall --quiet -y spconv > /dev/null 2>&1
-    for cu in cu126 cu124 cu121 cu120; do
-        log "trying spconv-$cu==2.3.8"
-        if pip_q "spconv-$cu==2.3.8" && spconv_cuda_ok; then
-            SPCONV="spconv-$cu==2.3.8"
-            break
-        fi
-        "$PY" -m pip uninstall --quiet -y "spconv-$cu" "cumm-$cu" > /dev/null 2>&1
-    done
-fi
-if [ -z "$SPCONV" ]; then
-    echo "gpu_check: no CUDA build of spconv ran a sparse convolution on this GPU" \
-        "(tried cu126, cu124, cu121, cu120)" >&2
+# --- 1. the machine's torch and the few wheels it lacks ------------------------------------
+if ! "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)" 2> /dev/null
+then
+    echo "gpu_check: $PY has no torch that sees the GPU; install a CUDA or ROCm build of" \
+        "torch for it (or point PYTHON= at the python that has one)" >&2
     exit 1
 fi
-log "venv ready: $("$PY" -c 'import torch; print("torch", torch.__version__)'), $SPCONV"
+MISSING=$("$PY" -c "
+import importlib.util as u
+print(' '.join(m for m in ('numpy', 'scipy', 'PIL', 'pytest') if u.find_spec(m) is None))")
+if [ -n "$MISSING" ]; then
+    echo "gpu_check: $PY lacks $MISSING (the core needs numpy, scipy and pillow, the check" \
+        "pytest); install them there first" >&2
+    exit 1
+fi
+WHEELS=${GPU_CHECK_WHEELS:-}
+if [ -z "$WHEELS" ]; then
+    WHEELS="$WORK/wheels"
+    PYV=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+    log "no GPU_CHECK_WHEELS: downloading the wheels (benchmarks/gpu_wheels.sh)"
+    PYTHON="$PY" bash benchmarks/gpu_wheels.sh "$WHEELS" "$PYV" > "$WORK/wheels.log" 2>&1 || {
+        echo "gpu_check: could not download the wheels (no registry here?); make them" \
+            "elsewhere with benchmarks/gpu_wheels.sh DIR and pass GPU_CHECK_WHEELS=DIR" >&2
+        tail -3 "$WORK/wheels.log" >&2
+        exit 1
+    }
+fi
+SITE="$WORK/site"
+mkdir -p "$SITE"
+INSTALLED=()
+for pair in spconv_triton:spconv_triton plyfile:plyfile tqdm:tqdm safetensors:safetensors; do
+    mod=${pair%%:*}
+    whl=${pair##*:}
+    "$PY" -c "import $mod" 2> /dev/null && continue
+    files=("$WHEELS"/"$whl"-*.whl)
+    if [ ! -f "${files[0]}" ]; then
+        echo "gpu_check: $PY lacks $mod and $WHEELS has no $whl wheel" \
+            "(make DIR with benchmarks/gpu_wheels.sh DIR)" >&2
+        exit 1
+    fi
+    "$PY" -m pip install --quiet --disable-pip-version-check --no-index --no-deps --no-compile \
+        --target "$SITE" "${files[0]}" || exit 1
+    INSTALLED+=("$(basename "${files[0]}")")
+done
+export PYTHONPATH="$SITE:$ROOT/src${PYTHONPATH:+:$PYTHONPATH}"
+BACKEND=$("$PY" -c "from online3d.sparse.conv import BACKEND; print(BACKEND)") || {
+    echo "gpu_check: online3d's sparse backend did not load (see above)" >&2
+    exit 1
+}
+log "ready: torch $("$PY" -c 'import torch; print(torch.__version__)'), sparse backend" \
+    "$BACKEND, installed: ${INSTALLED[*]:-nothing}"
 
-# each step: name, seconds, exit code, log file
+# each step: name, seconds, exit code, log file; cut at the time left (rc 124)
 step() {
     local name=$1
     shift
     local t=$SECONDS
+    local left=$((BUDGET - 25 - (SECONDS - T0)))
+    if [ $left -lt 10 ]; then
+        log "$name skipped: the time is spent"
+        printf '%s\t0\t124\t%s\n' "$name" "$WORK/$name.log" >> "$STEPS_TSV"
+        echo "skipped: no time left" > "$WORK/$name.log"
+        return 0
+    fi
     log "$name ..."
-    "$@" > "$WORK/$name.log" 2>&1
+    timeout "$left" "$@" > "$WORK/$name.log" 2>&1
     local rc=$?
     printf '%s\t%s\t%s\t%s\n' "$name" "$((SECONDS - t))" "$rc" "$WORK/$name.log" >> "$STEPS_TSV"
     [ $rc -eq 0 ] || { log "$name FAILED (rc $rc), last lines:"; tail -5 "$WORK/$name.log"; }
@@ -103,12 +119,12 @@ step() {
 }
 
 # --- 2. CUDA tests -----------------------------------------------------------------------
-step cuda_tests "$PY" -m pytest -q -p no:cacheprovider -m gpu tests
+step cuda_tests "$PY" -m pytest -q -p no:cacheprovider -m gpu tests/sparse/test_cuda_parity.py
 
 # --- 3. training on the GPU --------------------------------------------------------------
-OL="$VENV/bin/online3d"
-step synth_data bash -c "'$OL' synth --scenes 4 --frames 40 --speed 0.05 0.2 --seed 1 \
-    --out '$WORK/data/train' && '$OL' synth --scenes 1 --frames 40 --speed 0.05 0.2 --seed 2 \
+OL=("$PY" -m online3d)
+step synth_data bash -c "'$PY' -m online3d synth --scenes 4 --frames 40 --speed 0.05 0.2 --seed 1 \
+    --out '$WORK/data/train' && '$PY' -m online3d synth --scenes 1 --frames 40 --speed 0.05 0.2 --seed 2 \
     --out '$WORK/data/val'"
 # the SynthRooms configs, shortened, on the GPU, bf16, on the small set; stage 2 (and the
 # instance stage 1) start from the runs made just before
@@ -131,13 +147,13 @@ for name, parent in init.items():
 EOF
 for name in semseg_synth_sv semseg_synth_online_adapters det_synth_sv det_synth_online_adapters \
     inst_synth_sv inst_synth_online_adapters; do
-    step "train_$name" "$OL" train "$WORK/configs/$name.json" --out "$WORK/runs/$name" --quiet
+    step "train_$name" "${OL[@]}" train "$WORK/configs/$name.json" --out "$WORK/runs/$name" --quiet
 done
 
 # --- 4. torchrun on one GPU, then evaluation of its run folder -----------------------------
-step torchrun_1gpu "$VENV/bin/torchrun" --standalone --nproc_per_node=1 -m online3d train \
+step torchrun_1gpu "$PY" -m torch.distributed.run --standalone --nproc_per_node=1 -m online3d train \
     "$WORK/configs/semseg_synth_sv.json" --out "$WORK/runs/torchrun" --stop-after 20 --quiet
-step eval_torchrun_run "$OL" eval "$WORK/runs/torchrun" --data "$WORK/data/val" --device cuda \
+step eval_torchrun_run "${OL[@]}" eval "$WORK/runs/torchrun" --data "$WORK/data/val" --device cuda \
     --quiet
 
 # --- 5. online vs single-view step at 20k points -------------------------------------------
@@ -145,11 +161,12 @@ step step_timing "$PY" benchmarks/bench_device_step.py --device cuda --points 20
     --out "$WORK/step_timing.json"
 
 # --- the JSON ------------------------------------------------------------------------------
-"$PY" - "$WORK" "$OUT" "$SPCONV" "$((SECONDS - T0))" << 'EOF'
+"$PY" - "$WORK" "$OUT" "$BACKEND" "$((SECONDS - T0))" "${INSTALLED[*]:-}" << 'EOF'
 import json, subprocess, sys
 from pathlib import Path
 import torch
-work, out, spconv, secs = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+work, out, backend, secs = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+installed = sys.argv[5].split()
 steps = {}
 for line in (work / "steps.tsv").read_text().splitlines():
     name, s, rc, logf = line.split("\t")
@@ -166,7 +183,9 @@ timing = work / "step_timing.json"
 commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout
 result = {
     "benchmark": "gpu_check", "gpu": torch.cuda.get_device_name(0),
-    "torch": torch.__version__, "cuda": torch.version.cuda, "spconv": spconv,
+    "torch": torch.__version__, "cuda": torch.version.cuda,
+    "hip": getattr(torch.version, "hip", None), "sparse_backend": backend,
+    "wheels_installed": installed,
     "commit": commit.strip(), "seconds": secs, "all_passed": all(r["rc"] == 0 for r in steps.values()),
     "steps": steps,
     "step_timing": json.loads(timing.read_text()) if timing.is_file() else None,

@@ -221,7 +221,7 @@ def test_two_threads_bitwise_deterministic():
 def test_chunked_gather_equals_one_block(monkeypatch):
     """The memory-bounded path (many chunks of output rows) computes the same values and
     gradients as one gathered block."""
-    import online3d.sparse.conv as conv
+    import online3d.sparse.cpu_conv as conv
 
     idx = random_sites(150, 8, 3)
     layer = SubMConv3d(4, 6, 3).double()

@@ -273,3 +273,21 @@ def test_plots_write_pngs_and_reject_malformed_input(tmp_path):
     with pytest.raises(ValueError, match="keyframes"):
         plot_latency({"series": lat["series"]}, tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+def test_learning_curve_draws_the_training_loss_and_checks_its_length(tmp_path):
+    from online3d.viz.plots import plot_learning_curve
+
+    curve = {
+        "steps": [1500, 3000, 4500, 6000],
+        "rows": {"1 seq": [19.2, 27.1, 40.0, 45.5]},
+        "metric": "mAP@0.25 (%)",
+        "baselines": {"shipped": {"1 seq": 19.2}},
+        "train_loss": [2.1, 1.7, None, 1.2],
+        "xlabel": "training steps",
+    }
+    out = plot_learning_curve(curve, tmp_path / "curve.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="train_loss has 2 values for 4 steps"):
+        plot_learning_curve({**curve, "train_loss": [1.0, 2.0]}, tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()

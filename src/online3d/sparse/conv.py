@@ -1,14 +1,10 @@
-"""Sparse convolutions over spconv 2.3.8, correct and deterministic on the CPU.
+"""Sparse convolution layers with spconv's API and weights, on the CPU and on any GPU.
 
-On CUDA every layer is plain spconv. On the CPU, spconv's own gather / scatter kernel races
-with more than one OpenMP thread (DESIGN.md section 5, trap 3), so the layers here keep
-spconv's kernel maps (``spconv.pytorch.ops.get_indice_pairs``, native algorithm) and its
-weight layout (``(C_out, *kernel, C_in)``), but compute the convolution themselves: the
-kernel map becomes two dense neighbour tables (output -> input and input -> output per
-offset, cached with the map), and the forward pass and both gradients are one row gather
-and one GEMM each (chunked to bound memory). No scatter-add anywhere, so the result is
-bitwise the same for any number of threads. Both paths share parameters, so a checkpoint
-trained on one device runs on the other.
+The layer classes subclass the active backend's (:mod:`online3d.sparse.backend`: spconv, or
+spconv-triton on a GPU machine without spconv's CUDA build). A GPU tensor runs the backend's
+own kernels; a CPU tensor runs online3d's deterministic table convolution
+(:mod:`online3d.sparse.cpu_conv`). Every backend keeps spconv's parameters and weight layout
+``(C_out, *kernel, C_in)``, so a checkpoint trained on one device or backend runs on another.
 
 Layer semantics (identical to spconv):
 - ``SubMConv3d`` / ``SubMConv2d``: submanifold, output sites = input sites;
@@ -23,266 +19,29 @@ Layer semantics (identical to spconv):
 from __future__ import annotations
 
 import numpy as np
-import spconv.pytorch as spconv
-import torch
-from spconv.core import ConvAlgo
-from spconv.pytorch import ops
-from spconv.pytorch.core import IndiceData
 
-from online3d.sparse._patch import patch_spconv
+from online3d.sparse.backend import active_backend, backend_module
 
-patch_spconv()
+BACKEND = active_backend()
+"""``"spconv"`` or ``"spconv-triton"``: the library whose classes and GPU kernels run here."""
+_sp = backend_module(BACKEND)
 
-SparseConvTensor = spconv.SparseConvTensor
-
-
-_GATHER_BUDGET = 1 << 23
-"""Largest gathered block (elements) one chunk of :func:`_gather_gemm` materialises."""
-
-
-def kernel_tables(
-    pairs: torch.Tensor,
-    pair_num: torch.Tensor,
-    num_in: int,
-    num_out: int,
-    subm: bool,
-    inverse: bool,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Dense neighbour tables of a kernel map, for both directions of the convolution.
-
-    Every (output site, offset) of a sparse convolution reads at most one input site and
-    every (input site, offset) feeds at most one output site, so a kernel map is two tables.
-
-    Args:
-        pairs: (2, K, P) int32 spconv pair table (row 0 input, row 1 output of the *forward*
-            layer); pair_num: (K,) valid pairs per offset.
-        num_in / num_out: sites on each side of *this* layer.
-        subm: spconv's submanifold layout (first half of the offsets stored, centre implicit;
-            offset ``K-1-k`` is offset ``k`` with the rows swapped).
-        inverse: read the map backwards (an inverse conv onto the strided layer's input).
-
-    Returns:
-        ``gather (num_out, K)`` int64: input row read by each output at each offset, and
-        ``scatter (num_in, K)`` int64: output row fed by each input at each offset; a missing
-        entry holds ``num_in`` (resp. ``num_out``), the row of an appended zero.
-    """
-    kvol, width = pairs.shape[1], pairs.shape[2]
-    src_row, dst_row = (1, 0) if inverse else (0, 1)
-    gather = torch.full((num_out, kvol), num_in, dtype=torch.int64)
-    scatter = torch.full((num_in, kvol), num_out, dtype=torch.int64)
-    if subm:
-        ids = torch.arange(num_in, dtype=torch.int64)
-        gather[:, kvol // 2] = ids
-        scatter[:, kvol // 2] = ids
-    valid = torch.arange(width).view(1, -1) < pair_num.view(-1, 1).long()  # (K, P)
-    k = torch.arange(kvol).view(-1, 1).expand(-1, width)[valid]
-    src = pairs[src_row][valid].long()
-    dst = pairs[dst_row][valid].long()
-    gather[dst, k] = src
-    scatter[src, k] = dst
-    if subm:  # the mirrored offset K-1-k, stored implicitly
-        gather[src, kvol - 1 - k] = dst
-        scatter[dst, kvol - 1 - k] = src
-    return gather, scatter
-
-
-def _gather_gemm(features: torch.Tensor, table: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """``out[o] = sum_k weight[k] @ features[table[o, k]]`` as gathers and one GEMM per chunk.
-
-    Args:
-        features: (N, C_in); a zero row is appended for the missing entries (``table == N``).
-        table: (M, K) int64 rows into ``features`` (or N).
-        weight: (K * C_in, C_out).
-
-    Returns:
-        (M, C_out).
-    """
-    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
-    m, kvol = table.shape
-    width = kvol * features.shape[1]
-    step = max(1, _GATHER_BUDGET // max(width, 1))
-    if m <= step:
-        return padded.index_select(0, table.reshape(-1)).view(m, width) @ weight
-    out = features.new_empty((m, weight.shape[1]))
-    for a in range(0, m, step):
-        rows = table[a : a + step]
-        out[a : a + len(rows)] = padded.index_select(0, rows.reshape(-1)).view(-1, width) @ weight
-    return out
-
-
-def _gathered_t_mm(features: torch.Tensor, table: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """``sum_o features[table[o]]^T grad[o]``: (K * C_in, C_out), chunked like
-    :func:`_gather_gemm`."""
-    padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
-    m, kvol = table.shape
-    width = kvol * features.shape[1]
-    step = max(1, _GATHER_BUDGET // max(width, 1))
-    total = grad.new_zeros((width, grad.shape[1]))
-    for a in range(0, m, step):
-        rows = table[a : a + step]
-        g = padded.index_select(0, rows.reshape(-1)).view(-1, width)
-        total += g.t() @ grad[a : a + len(rows)]
-    return total
-
-
-class _TableConv(torch.autograd.Function):
-    """Sparse convolution over neighbour tables; forward and both gradients are gathers and
-    GEMMs (no scatter-add), so they are deterministic for any thread count."""
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: torch.autograd.function.FunctionCtx,
-        features: torch.Tensor,
-        weight: torch.Tensor,
-        gather: torch.Tensor,
-        scatter: torch.Tensor,
-    ) -> torch.Tensor:
-        c_out, kvol, c_in = weight.shape
-        ctx.save_for_backward(features, weight, gather, scatter)
-        return _gather_gemm(features, gather, weight.permute(1, 2, 0).reshape(kvol * c_in, c_out))
-
-    @staticmethod
-    def backward(  # type: ignore[override]
-        ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor
-    ) -> tuple[torch.Tensor | None, ...]:
-        features, weight, gather, scatter = ctx.saved_tensors
-        c_out, kvol, c_in = weight.shape
-        grad_out = grad_out.contiguous()
-        grad_features = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            w_t = weight.permute(1, 0, 2).reshape(kvol * c_out, c_in)
-            grad_features = _gather_gemm(grad_out, scatter, w_t)
-        if ctx.needs_input_grad[1]:
-            gw = _gathered_t_mm(features, gather, grad_out)  # (K * C_in, C_out)
-            grad_weight = gw.view(kvol, c_in, c_out).permute(2, 0, 1).contiguous()
-        return grad_features, grad_weight, None, None
-
-
-def _cached_tables(
-    datas: IndiceData | None,
-    pairs: torch.Tensor,
-    pair_num: torch.Tensor,
-    num_in: int,
-    num_out: int,
-    subm: bool,
-    inverse: bool,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`kernel_tables`, kept on spconv's kernel-map record when there is one."""
-    key = "_online3d_tables_inverse" if inverse else "_online3d_tables"
-    cached = getattr(datas, key, None) if datas is not None else None
-    if cached is not None and cached[0].shape == (num_out, pairs.shape[1]):
-        return cached
-    tables = kernel_tables(pairs, pair_num, num_in, num_out, subm, inverse)
-    if datas is not None:
-        setattr(datas, key, tables)
-    return tables
+SparseConvTensor = _sp.SparseConvTensor
 
 
 class _CpuConvMixin:
-    """Replaces spconv's CPU compute with :class:`_TableConv`; CUDA is untouched."""
+    """CPU tensors run :func:`online3d.sparse.cpu_conv.cpu_conv_forward`; GPU tensors the
+    backend's own forward."""
 
     def forward(self, input: SparseConvTensor) -> SparseConvTensor:  # noqa: A002
-        if input.features.is_cuda:
+        if input.features.device.type != "cpu":
             return super().forward(input)  # type: ignore[misc]
-        return _cpu_conv_forward(self, input)
+        from online3d.sparse.cpu_conv import cpu_conv_forward
+
+        return cpu_conv_forward(self, input)
 
 
-def _cpu_conv_forward(m: spconv.SparseConvolution, x: SparseConvTensor) -> SparseConvTensor:
-    features = x.features
-    if features.shape[1] != m.in_channels:
-        raise ValueError(
-            f"{type(m).__name__}: input has {features.shape[1]} channels, layer expects "
-            f"{m.in_channels}"
-        )
-    indices = x.indices
-    if indices.dtype != torch.int32 or not indices.is_contiguous():
-        indices = indices.to(torch.int32).contiguous()  # trap 1: spconv needs this layout
-    spatial_shape = x.spatial_shape
-    # under autocast (train.amp) the GEMMs run in its dtype, forward and backward alike
-    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
-    if dtype is not None:
-        features = features.to(dtype)
-    weight = m.weight.reshape(m.out_channels, -1, m.in_channels).to(features.dtype)
-    bias = None if m.bias is None else m.bias.to(features.dtype)
-    out_tensor = x.shadow_copy()
-    if m.conv1x1:
-        out = features @ weight[:, 0, :].t()
-        if bias is not None:
-            out = out + bias
-        out_tensor = out_tensor.replace_feature(out)
-        out_tensor.indices = indices
-        return out_tensor
-
-    indice_dict = x.indice_dict.copy()
-    datas = x.find_indice_pair(m.indice_key) if m.indice_key is not None else None
-    if m.inverse:
-        if datas is None:
-            raise KeyError(
-                f"SparseInverseConv with indice_key {m.indice_key!r}: no strided layer with this "
-                "key ran on this tensor's history"
-            )
-        out_ids, pairs, pair_num = datas.indices, datas.indice_pairs, datas.indice_pair_num
-        out_shape = datas.spatial_shape
-    elif datas is not None:
-        if not m.subm:
-            raise ValueError(f"indice_key {m.indice_key!r} is reused by a non-submanifold layer")
-        out_ids, pairs, pair_num = datas.out_indices, datas.indice_pairs, datas.indice_pair_num
-        out_shape = spatial_shape
-    else:
-        if m.subm:
-            out_shape = spatial_shape
-        elif m.transposed:
-            out_shape = ops.get_deconv_output_size(
-                spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation, m.output_padding
-            )
-        else:
-            out_shape = ops.get_conv_output_size(
-                spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation
-            )
-        out_ids, pairs, pair_num = ops.get_indice_pairs(
-            indices,
-            x.batch_size,
-            spatial_shape,
-            ConvAlgo.Native,
-            m.kernel_size,
-            m.stride,
-            m.padding,
-            m.dilation,
-            m.output_padding,
-            m.subm,
-            m.transposed,
-        )
-        if m.indice_key is not None:
-            datas = indice_dict[m.indice_key] = IndiceData(
-                out_ids,
-                indices,
-                pairs,
-                pair_num,
-                spatial_shape,
-                out_shape,
-                is_subm=m.subm,
-                algo=ConvAlgo.Native,
-                ksize=m.kernel_size,
-                stride=m.stride,
-                padding=m.padding,
-                dilation=m.dilation,
-            )
-    num_out = int(out_ids.shape[0])
-    tables = _cached_tables(
-        datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
-    )
-    with torch.autocast("cpu", enabled=False):  # the inputs already have one dtype
-        out = _TableConv.apply(features.contiguous(), weight, *tables)
-    if bias is not None:
-        out = out + bias
-    out_tensor = out_tensor.replace_feature(out)
-    out_tensor.indices = out_ids.contiguous()
-    out_tensor.indice_dict = indice_dict
-    out_tensor.spatial_shape = [int(v) for v in out_shape]
-    return out_tensor
-
-
-class SubMConv3d(_CpuConvMixin, spconv.SubMConv3d):
+class SubMConv3d(_CpuConvMixin, _sp.SubMConv3d):
     """Submanifold 3D conv, ``(C_in -> C_out)``, kernel ``k``, optional dilation."""
 
     def __init__(
@@ -300,7 +59,7 @@ class SubMConv3d(_CpuConvMixin, spconv.SubMConv3d):
         )  # fmt: skip
 
 
-class SubMConv2d(_CpuConvMixin, spconv.SubMConv2d):
+class SubMConv2d(_CpuConvMixin, _sp.SubMConv2d):
     """Submanifold 2D conv (used by the 3D-to-2D adapter on projected memory)."""
 
     def __init__(
@@ -318,7 +77,7 @@ class SubMConv2d(_CpuConvMixin, spconv.SubMConv2d):
         )  # fmt: skip
 
 
-class SparseConv3d(_CpuConvMixin, spconv.SparseConv3d):
+class SparseConv3d(_CpuConvMixin, _sp.SparseConv3d):
     """Strided (down-sampling) 3D conv; pass ``indice_key`` to allow an inverse layer."""
 
     def __init__(
@@ -336,7 +95,7 @@ class SparseConv3d(_CpuConvMixin, spconv.SparseConv3d):
         )  # fmt: skip
 
 
-class SparseInverseConv3d(_CpuConvMixin, spconv.SparseInverseConv3d):
+class SparseInverseConv3d(_CpuConvMixin, _sp.SparseInverseConv3d):
     """Up-sampling onto the input sites of the strided layer with the same ``indice_key``."""
 
     def __init__(
@@ -346,7 +105,7 @@ class SparseInverseConv3d(_CpuConvMixin, spconv.SparseInverseConv3d):
         super().__init__(in_channels, out_channels, kernel_size, indice_key=indice_key, bias=bias)
 
 
-class SparseConvTranspose3d(_CpuConvMixin, spconv.SparseConvTranspose3d):
+class SparseConvTranspose3d(_CpuConvMixin, _sp.SparseConvTranspose3d):
     """Generative transposed 3D conv: each input site spawns ``kernel^3`` output sites."""
 
     def __init__(

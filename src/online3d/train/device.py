@@ -3,8 +3,9 @@
 ``train.device`` (or ``online3d train --device``) is ``cpu``, ``cuda`` or ``cuda:N``. Under
 ``torchrun`` on CUDA every process takes the GPU of its ``LOCAL_RANK`` (``cuda`` then means
 "this process's GPU"; ``cuda:N`` is refused unless N is that GPU, since it would put every
-process on one). A CUDA device needs a CUDA build of torch and of spconv; both are checked
-before anything is built, with an error that says what to install.
+process on one). A CUDA device needs a CUDA (or ROCm) build of torch and a sparse backend that
+runs on it (spconv's CUDA build or spconv-triton, :mod:`online3d.sparse.backend`); both are
+checked before anything is built, with an error that says what to install.
 
 ``train.amp`` is ``none``, ``bf16`` (autocast, no scaler) or ``fp16`` (autocast and a gradient
 scaler). Autocast runs matrix products and convolutions in the low precision and keeps
@@ -23,14 +24,17 @@ from typing import Any
 
 import torch
 
+from online3d.sparse.backend import active_backend, gpu_ready, installed
+
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def spconv_has_cuda() -> bool:
-    """Whether the installed spconv is a CUDA build (``spconv-cu12x``), not the CPU wheel."""
+    """Whether the installed spconv is a CUDA build (``spconv-cu12x``), not the CPU wheel
+    (False without spconv)."""
     try:
         from spconv.core_cc.csrc.sparse.all import SpconvOps
-    except ImportError:  # pragma: no cover - spconv is a dependency
+    except ImportError:
         return False
     return not SpconvOps.is_cpu_only_build()
 
@@ -74,12 +78,9 @@ def resolve_device(requested: str, where: str = "train.device") -> torch.device:
             "CUDA device; on a GPU machine install a CUDA build of torch (see README, 'Training "
             "on GPUs'), or train with --device cpu"
         )
-    if not spconv_has_cuda():
-        raise ValueError(
-            f"{where}: {requested!r} asked for, but the installed spconv is the CPU build; "
-            "install the CUDA one matching torch (e.g. pip uninstall -y spconv && pip install "
-            "spconv-cu120), or run benchmarks/gpu_check.sh which does it"
-        )
+    missing = gpu_ready(active_backend(), installed())
+    if missing is not None:
+        raise ValueError(f"{where}: {requested!r} asked for, but {missing}")
     if text == "cuda":
         index = int(os.environ.get("LOCAL_RANK", "0"))
     else:

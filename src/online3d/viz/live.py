@@ -17,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from online3d.optional import require
+
 VIEWER_MODES = ("spawn", "web")
 WEB_PORT = 9090
 GRPC_PORT = 9876
@@ -25,7 +27,7 @@ GRPC_PORT = 9876
 def viewer_sinks(spec: str, report: Callable[[str], None] = print) -> Callable[[Any], list[Any]]:
     """The ``live=`` argument of :class:`online3d.viz.recording.StreamRecorder` for ``spec``
     (``"spawn"``, ``"web"`` or a viewer URL)."""
-    import rerun as rr
+    rr = require("rerun", "the live viewer")
 
     if spec == "spawn":
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from online3d.fileio import atomic_save
+from online3d.optional import require
 from online3d.viz.render import _out_path
 
 
@@ -52,7 +53,7 @@ def plot_benchmark(
         title: optional figure title.
         decimals: digits printed on the bars.
     """
-    from matplotlib.figure import Figure
+    Figure = require("matplotlib.figure", "the benchmark plots").Figure
 
     if not isinstance(table, dict) or not {"columns", "rows"} <= table.keys():
         raise ValueError("plot_benchmark: table must be {'columns': [..], 'rows': {method: [..]}}")
@@ -89,7 +90,7 @@ def plot_latency(results: dict, path: str | Path, title: str | None = None) -> P
         results: ``{"keyframes": [10, 50, 200], "series": {method: [ms per keyframe count]}}``.
         path: output PNG.
     """
-    from matplotlib.figure import Figure
+    Figure = require("matplotlib.figure", "the benchmark plots").Figure
 
     if not isinstance(results, dict) or "keyframes" not in results or "series" not in results:
         raise ValueError("plot_latency: need {'keyframes': [...], 'series': {name: [ms, ...]}}")
@@ -119,11 +120,14 @@ def plot_learning_curve(curve: dict, path: str | Path, title: str | None = None)
 
     Args:
         curve: ``{"steps": [s, ...], "rows": {column: [value per step]}, "metric": "mAP",
-            "baselines": {label: {column: value}}}`` (``baselines`` optional: e.g. the
-            single-view model, drawn as a dashed line per column in the same colour).
+            "baselines": {label: {column: value}}, "train_loss": [loss or None per step],
+            "xlabel": "training steps"}`` (``baselines``, ``train_loss`` and ``xlabel``
+            optional: the single-view model as a dashed line per column in the same colour,
+            the training loss in grey on a second axis). Steps spanning 8x or more are drawn
+            on a log axis.
         path: output PNG.
     """
-    from matplotlib.figure import Figure
+    Figure = require("matplotlib.figure", "the benchmark plots").Figure
 
     if not isinstance(curve, dict) or not {"steps", "rows"} <= curve.keys():
         raise ValueError("plot_learning_curve: curve must be {'steps': [..], 'rows': {..}}")
@@ -138,12 +142,26 @@ def plot_learning_curve(curve: dict, path: str | Path, title: str | None = None)
             if col in per_col and per_col[col] is not None:
                 ax.axhline(float(per_col[col]), color=colour, ls="--", lw=1,
                            label=f"{col}: {base}")  # fmt: skip
-    ax.set_xscale("log", base=2)
+    if len(steps) and max(steps) >= 8 * min(steps):
+        ax.set_xscale("log", base=2)
     ax.set_xticks(steps, [str(int(s)) for s in steps])
-    ax.set_xlabel("stage-2 steps")
+    ax.set_xlabel(curve.get("xlabel", "stage-2 steps"))
     ax.set_ylabel(curve.get("metric", ""))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left")
+    loss = curve.get("train_loss")
+    if loss is not None:
+        if len(loss) != len(steps):
+            raise ValueError(
+                f"plot_learning_curve: train_loss has {len(loss)} values for {len(steps)} steps"
+            )
+        pairs = [(s, float(v)) for s, v in zip(steps, loss, strict=True) if v is not None]
+        if pairs:
+            twin = ax.twinx()
+            twin.plot([s for s, _ in pairs], [v for _, v in pairs], "s:", color="0.45",
+                      label="training loss")  # fmt: skip
+            twin.set_ylabel("training loss (mean since the previous point)", color="0.45")
+            twin.legend(fontsize=7, loc="upper right")
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

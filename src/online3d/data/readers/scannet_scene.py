@@ -30,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from plyfile import PlyData
 
 from online3d.data.classes import SEMANTIC_TO_OBJECT, apply_lut, nyu40_to_scannet20_lut
 from online3d.data.readers.common import ReaderError, find_label_map
 from online3d.data.scene import SceneGroundTruth
+from online3d.optional import require
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,8 +94,9 @@ def read_axis_alignment(txt_path: Path) -> np.ndarray | None:
 
 
 def _read_ply(path: Path, props: tuple[str, ...]) -> dict[str, np.ndarray]:
+    ply = require("plyfile", "reading ScanNet meshes")
     try:
-        vertex = PlyData.read(str(path))["vertex"]
+        vertex = ply.PlyData.read(str(path))["vertex"]
         return {p: np.asarray(vertex[p]) for p in props}
     except FileNotFoundError as e:
         raise ReaderError(f"{path}: file not found") from e

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from plyfile import PlyData, PlyParseError
 
 from online3d.data.classes import (
     SCENENN16_FROM_SCANNET20,
@@ -34,6 +33,7 @@ from online3d.data.classes import (
 )
 from online3d.data.readers.common import ReaderError
 from online3d.data.scene import SceneGroundTruth
+from online3d.optional import require
 
 NYU40: tuple[str, ...] = (
     "wall", "floor", "cabinet", "bed", "chair", "sofa", "table", "door", "window",
@@ -121,11 +121,12 @@ def read_scenenn_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Raises:
         ReaderError: missing, unreadable or truncated file, or a missing vertex property.
     """
+    ply = require("plyfile", "reading SceneNN meshes")
     try:
-        v = PlyData.read(str(path))["vertex"].data
+        v = ply.PlyData.read(str(path))["vertex"].data
     except FileNotFoundError as e:
         raise ReaderError(f"{path}: mesh not found (SceneNN ships <scene>.ply)") from e
-    except (PlyParseError, KeyError, ValueError, EOFError, OSError) as e:
+    except (ply.PlyParseError, KeyError, ValueError, EOFError, OSError) as e:
         raise ReaderError(f"{path}: not a readable PLY mesh ({e})") from e
     needed = ("x", "y", "z", "red", "green", "blue", "label")
     missing = [k for k in needed if k not in v.dtype.names]

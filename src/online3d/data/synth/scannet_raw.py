@@ -39,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from plyfile import PlyData, PlyElement
 from tqdm import tqdm
 
 from online3d.data.frame import Frame
@@ -49,6 +48,7 @@ from online3d.data.readers.sens import write_sens
 from online3d.data.synth import writer as wr
 from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.fileio import atomic_path, atomic_write_text
+from online3d.optional import require
 
 COLOR_SCALE = 2
 """Stored colour size / depth size (ScanNet: 1296x968 colour, 640x480 depth)."""
@@ -97,8 +97,9 @@ def _write_vertex_ply(path: Path, fields: list[tuple[str, np.ndarray, str]]) -> 
     arr = np.empty(n, dtype=[(name, dt) for name, _, dt in fields])
     for name, values, _ in fields:
         arr[name] = values
+    ply = require("plyfile", "writing ScanNet-format meshes")
     with atomic_path(path) as tmp:
-        PlyData([PlyElement.describe(arr, "vertex")], text=False).write(str(tmp))
+        ply.PlyData([ply.PlyElement.describe(arr, "vertex")], text=False).write(str(tmp))
 
 
 def _png(img: np.ndarray) -> bytes:

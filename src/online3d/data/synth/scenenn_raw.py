@@ -29,7 +29,6 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 from PIL import Image
-from plyfile import PlyData, PlyElement
 from tqdm import tqdm
 
 from online3d.data.classes import SCANNET20
@@ -39,6 +38,7 @@ from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.data.synth.render import RayCaster
 from online3d.fileio import atomic_path, atomic_write_text
 from online3d.geometry.camera import scale_intrinsics
+from online3d.optional import require
 
 STRUCTURE_IDS = {1: 2001, 2: 2002, 22: 2022}
 """NYU40 id of wall / floor / ceiling -> its annotation id."""
@@ -132,9 +132,10 @@ def write_scenenn_scene(scene: SynthScene, scenes_dir: str | Path, progress: boo
         vert[k] = c["colors"][:, i]
     vert["label"] = vertex_annotation_ids(scene)
     faces = np.empty(0, dtype=[("vertex_indices", "i4", (3,))])
+    ply = require("plyfile", "writing SceneNN-format meshes")
     with atomic_path(d / f"{scene.name}.ply") as tmp:
-        PlyData(
-            [PlyElement.describe(vert, "vertex"), PlyElement.describe(faces, "face")],
+        ply.PlyData(
+            [ply.PlyElement.describe(vert, "vertex"), ply.PlyElement.describe(faces, "face")],
             text=False,
         ).write(str(tmp))
     atomic_write_text(d / f"{scene.name}.xml", _annotation_xml(scene))
