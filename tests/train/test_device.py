@@ -115,6 +115,18 @@ def test_gpu_check_stops_with_a_clear_message_without_a_gpu(tmp_path):
     assert not (tmp_path / "steps.tsv").read_text()  # nothing ran
 
 
+@pytest.mark.skipif(shutil.which("nvidia-smi") is not None, reason="a GPU machine runs it whole")
+def test_gpu_train_stops_with_a_clear_message_without_a_gpu(tmp_path):
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "gpu_train.sh"
+    env = {**os.environ, "GPU_TRAIN_WORK": str(tmp_path / "work"),
+           "GPU_TRAIN_OUT": str(tmp_path / "out"), "PATH": "/usr/bin:/bin"}  # fmt: skip
+    r = subprocess.run(["bash", str(script)], capture_output=True, text=True, env=env,
+                       timeout=60)  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert "no NVIDIA GPU here" in r.stderr
+    assert not list((tmp_path / "out").iterdir())  # nothing written
+
+
 def test_sync_batch_norm_converts_every_norm_over_processes(monkeypatch):
     """train.sync_bn: one process keeps the model as it is; over processes every batch norm
     (RowBatchNorm1d included) becomes a SyncRowBatchNorm with the same weights and statistics
