@@ -25,6 +25,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -137,24 +138,32 @@ def data_info(data_dir: str | Path | None) -> dict[str, Any]:
 
 def _version(name: str) -> str | None:
     """Version of an installed package: the imported module's ``__version__``, else the
-    installed distribution ``name`` or ``name-*`` (``spconv-cu121``), without importing it."""
-    mod = sys.modules.get(name)
+    installed distribution ``name`` or, for spconv, ``spconv-cuNNN`` (a CUDA build), without
+    importing it."""
+    mod = sys.modules.get(name.replace("-", "_"))
     if mod is not None and getattr(mod, "__version__", None) is not None:
         return str(mod.__version__)
     for dist in importlib.metadata.distributions():
         dist_name = (dist.metadata["Name"] or "").lower().replace("_", "-")
-        if dist_name == name or dist_name.startswith(f"{name}-"):
+        if dist_name == name or (name == "spconv" and re.fullmatch(r"spconv-cu\d+", dist_name)):
             return dist.version
     return None
 
 
 def software_info() -> dict[str, Any]:
-    """Versions of python, torch (and the CUDA it was built with), spconv and numpy."""
+    """Versions of python, torch (and the CUDA it was built with), spconv, spconv-triton and
+    numpy, and the sparse backend in use (when :mod:`online3d.sparse` is imported)."""
     info: dict[str, Any] = {"python": platform.python_version()}
     for name in ("torch", "spconv", "numpy"):
         info[name] = _version(name)
     torch = sys.modules.get("torch")
     info["torch_cuda"] = getattr(getattr(torch, "version", None), "cuda", None)
+    triton = _version("spconv-triton")
+    if triton is not None:
+        info["spconv_triton"] = triton
+    conv = sys.modules.get("online3d.sparse.conv")
+    if conv is not None:
+        info["sparse_backend"] = conv.BACKEND
     return info
 
 

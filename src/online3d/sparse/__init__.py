@@ -1,6 +1,8 @@
-"""Sparse convolution over spconv 2.3.8: plain spconv on CUDA, a correct deterministic CPU path.
+"""Sparse convolution: spconv 2.3.8 or spconv-triton on GPUs, a correct deterministic CPU path.
 
-Importing this package applies the CPU fixes of DESIGN.md section 5.
+Importing this package chooses the backend (:mod:`online3d.sparse.backend`; read
+``ONLINE3D_SPARSE_BACKEND`` once) and, with spconv, applies the CPU fixes of DESIGN.md
+section 5.
 """
 
 from online3d.sparse.conv import (
