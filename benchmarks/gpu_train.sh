@@ -40,11 +40,11 @@ CORES=$(nproc)
 log "SynthRooms: $CORES processes of $SCENES scenes, and synth_val12"
 pids=()
 for k in $(seq 1 "$CORES"); do
-    "${OL[@]}" synth --scenes "$SCENES" --frames 100 --speed 0.05 0.2 --seed $((100 + k)) \
+    OMP_NUM_THREADS=1 "${OL[@]}" synth --scenes "$SCENES" --frames 100 --speed 0.05 0.2 --seed $((100 + k)) \
         --out "$WORK/parts/$k" --quiet > "$WORK/synth_$k.log" 2>&1 &
     pids+=($!)
 done
-"${OL[@]}" synth --scenes 12 --frames 20 120 --speed 0.05 0.2 --seed 2 \
+OMP_NUM_THREADS=1 "${OL[@]}" synth --scenes 12 --frames 20 120 --speed 0.05 0.2 --seed 2 \
     --out "$WORK/data/synth_val12" --quiet > "$WORK/synth_val.log" 2>&1 &
 pids+=($!)
 for p in "${pids[@]}"; do
