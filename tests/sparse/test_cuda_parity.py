@@ -55,8 +55,9 @@ def _sorted(features: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
 
 def _both(build: Callable[[], list[torch.nn.Module]], idx: torch.Tensor, spatial: list[int],
           c_in: int) -> list[tuple[torch.Tensor, ...]]:  # fmt: skip
-    if gpu_ready(active_backend(), installed()) is not None:
-        pytest.skip(f"no GPU sparse backend: {gpu_ready(active_backend(), installed())}")
+    missing = gpu_ready(active_backend(), installed())
+    if missing is not None:
+        pytest.skip(f"no GPU sparse backend: {missing}")
     torch.manual_seed(0)
     layers = build()
     f0 = torch.randn(len(idx), c_in, generator=torch.Generator().manual_seed(1))

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from online3d.data.preprocess import Batch
-from online3d.train.device import check_amp, move, resolve_device, spconv_has_cuda
+from online3d.train.device import check_amp, move, resolve_device
 from online3d.train.loader import iterate_steps
 
 
@@ -31,7 +31,10 @@ def test_cuda_without_cuda_says_what_to_install():
 
 
 def test_spconv_build_is_reported():
-    assert spconv_has_cuda() == (not _spconv_cpu_only())
+    """The CUDA build is told from the CPU wheel by its distribution name, as spconv says."""
+    from online3d.sparse.backend import installed
+
+    assert installed().spconv_cuda == (not _spconv_cpu_only())
 
 
 def _spconv_cpu_only() -> bool:

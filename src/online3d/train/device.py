@@ -29,16 +29,6 @@ from online3d.sparse.backend import active_backend, gpu_ready, installed
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def spconv_has_cuda() -> bool:
-    """Whether the installed spconv is a CUDA build (``spconv-cu12x``), not the CPU wheel
-    (False without spconv)."""
-    try:
-        from spconv.core_cc.csrc.sparse.all import SpconvOps
-    except ImportError:
-        return False
-    return not SpconvOps.is_cpu_only_build()
-
-
 def resolve_device(requested: str, where: str = "train.device") -> torch.device:
     """The device a process trains on.
 
