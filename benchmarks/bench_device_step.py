@@ -35,7 +35,7 @@ from bench_latency import InstanceStep, step_fn  # noqa: E402
 ASSETS = ROOT / "src" / "online3d" / "assets"
 SHIPPED = {
     "semseg": ASSETS / "semseg_synth_online_adapters",
-    "detection": ASSETS / "det_synth_online_adapters_long",
+    "detection": ASSETS / "det_synth_online_adapters_sv6000",
     "instance": ASSETS / "inst_synth_online_adapters",
 }
 LOADERS = {"semseg": load_segmenter, "detection": load_detector,

@@ -374,7 +374,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--height", type=int, default=120)
     p.add_argument("--segmenter", type=Path, default=ASSETS / "semseg_synth_online_adapters")
-    p.add_argument("--detector", type=Path, default=ASSETS / "det_synth_online_adapters_long")
+    p.add_argument("--detector", type=Path, default=ASSETS / "det_synth_online_adapters_sv6000")
     p.add_argument("--examples", type=int, default=3, help="messages kept per kind and column")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_fuzz.json")
     p.add_argument("--no-progress", action="store_true")

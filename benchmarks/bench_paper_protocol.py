@@ -81,7 +81,7 @@ def scannet_part(args: argparse.Namespace, work: Path, log: list[dict]) -> dict:
     # Table 2: room-level detection, every keyframe at 5k points, all boxes (shipped detector)
     det = work / "det_online"
     shutil.rmtree(det, ignore_errors=True)  # a copy: eval writes its metrics.json beside it
-    shutil.copytree(ASSETS / "det_synth_online_adapters_long", det)
+    shutil.copytree(ASSETS / "det_synth_online_adapters_sv6000", det)
     tables["Table 2"] = run([OL, "eval", str(det), "--data", str(prep), "--protocol", "paper",
                              "--quiet"], log)  # fmt: skip
     table2 = json.loads((det / "metrics.json").read_text())

@@ -41,7 +41,7 @@ from online3d.sparse import coords_to_keys
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online_adapters"
-DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online_adapters_long"
+DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online_adapters_sv6000"
 INST_ONLINE_CHECKPOINT = ASSETS / "inst_synth_online_adapters"
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
