@@ -309,6 +309,36 @@ def curve_semseg() -> str:
     return _curve("curve_semseg.json", "mIoU")
 
 
+def _sv_curve(path: str, metrics: tuple[str, ...]) -> str:
+    """A single-view / offline learning curve: one row per scored step, the first column's
+    metrics and the mean training loss since the previous point, then the references."""
+    d = _load(path)
+    col = d["protocol"]["columns"][0]
+    head = " / ".join(metrics)
+    lines = [f"| training steps | {head} (%), `{col}` | training loss (mean since the previous "
+             "point) |", "|---:|---:|---:|"]  # fmt: skip
+    for p in d["points"]:
+        loss = p.get("train_loss")
+        cells = " / ".join(_pct(p["metrics"][m][col]) for m in metrics)
+        lines.append(f"| {p['step']:,} | {cells} | {'' if loss is None else f'{loss:.2f}'} |")
+    for name, b in d["baselines"].items():
+        cells = " / ".join(_pct(b["metrics"][m][col]) for m in metrics)
+        lines.append(f"| {name} | {cells} | |")
+    return "\n".join(lines)
+
+
+def curve_det_sv() -> str:
+    return _sv_curve("curve_det_sv.json", ("mAP@0.25", "mAP@0.5"))
+
+
+def curve_semseg_sv() -> str:
+    return _sv_curve("curve_semseg_sv.json", ("mIoU",))
+
+
+def previous_detection_sv1500() -> str:
+    return _online_table("previous/online_detection_sv1500.json", None, "mAP@0.25", "mAP@0.5")
+
+
 def oracle_detection() -> str:
     """The ground-truth oracle rows of the detection benchmark."""
     d = _load("oracle_detection.json")
@@ -465,6 +495,9 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "valset": valset,
     "curve_detection": curve_detection,
     "curve_semseg": curve_semseg,
+    "curve_det_sv": curve_det_sv,
+    "curve_semseg_sv": curve_semseg_sv,
+    "previous_detection_sv1500": previous_detection_sv1500,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,
     "lookalike_semseg": lookalike_semseg,
