@@ -27,16 +27,16 @@ from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.eval.provenance import provenance
 from online3d.factory.runs import load_detector, load_instance_segmenter, load_segmenter
 from online3d.fileio import atomic_write_json
+from online3d.shipped import shipped_path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_latency import InstanceStep, step_fn  # noqa: E402
 
-ASSETS = ROOT / "src" / "online3d" / "assets"
 SHIPPED = {
-    "semseg": ASSETS / "semseg_synth_online_adapters",
-    "detection": ASSETS / "det_synth_online_adapters_sv6000",
-    "instance": ASSETS / "inst_synth_online_adapters",
+    "semseg": shipped_path("semantic"),
+    "detection": shipped_path("detection"),
+    "instance": shipped_path("instance"),
 }
 LOADERS = {"semseg": load_segmenter, "detection": load_detector,
            "instance": load_instance_segmenter}  # fmt: skip

@@ -64,6 +64,7 @@ from online3d.data.preprocess import PreprocessConfig, preprocess_frame
 from online3d.data.readers import ReaderError, write_sens
 from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.perceiver import OnlinePerceiver
+from online3d.shipped import shipped_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling fuzz_* modules
 
@@ -76,7 +77,6 @@ from fuzz_reader_corruptions import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-ASSETS = ROOT / "src" / "online3d" / "assets"
 COLUMNS = ("crashes", "state_changes", "wrongly_accepted", "wrongly_skipped", "validation_gaps")
 
 
@@ -373,8 +373,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--scene-frames", type=int, default=40, help="frames of the generated scan")
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--height", type=int, default=120)
-    p.add_argument("--segmenter", type=Path, default=ASSETS / "semseg_synth_online_adapters")
-    p.add_argument("--detector", type=Path, default=ASSETS / "det_synth_online_adapters_sv6000")
+    p.add_argument("--segmenter", type=Path, default=shipped_path("semantic"))
+    p.add_argument("--detector", type=Path, default=shipped_path("detection"))
     p.add_argument("--examples", type=int, default=3, help="messages kept per kind and column")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_fuzz.json")
     p.add_argument("--no-progress", action="store_true")

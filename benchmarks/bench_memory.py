@@ -30,9 +30,10 @@ from online3d.eval.provenance import provenance
 from online3d.factory.runs import load_segmenter
 from online3d.fileio import atomic_write_json
 from online3d.perceiver import OnlinePerceiver
+from online3d.shipped import shipped_path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = ROOT / "src/online3d/assets/semseg_synth_online_adapters"
+SHIPPED = shipped_path("semantic")
 SCENE = (4, 0)  # SynthRooms seed and index of the streamed room
 
 

@@ -34,10 +34,10 @@ from pathlib import Path
 
 from online3d.eval.provenance import provenance
 from online3d.fileio import atomic_write_json
+from online3d.shipped import shipped_path
 
 ROOT = Path(__file__).resolve().parents[1]
 OL = str(Path(sys.executable).with_name("online3d"))
-ASSETS = ROOT / "src" / "online3d" / "assets"
 
 
 def run(cmd: list[str], log: list[dict]) -> str:
@@ -81,7 +81,7 @@ def scannet_part(args: argparse.Namespace, work: Path, log: list[dict]) -> dict:
     # Table 2: room-level detection, every keyframe at 5k points, all boxes (shipped detector)
     det = work / "det_online"
     shutil.rmtree(det, ignore_errors=True)  # a copy: eval writes its metrics.json beside it
-    shutil.copytree(ASSETS / "det_synth_online_adapters_sv6000", det)
+    shutil.copytree(shipped_path("detection"), det)
     tables["Table 2"] = run([OL, "eval", str(det), "--data", str(prep), "--protocol", "paper",
                              "--quiet"], log)  # fmt: skip
     table2 = json.loads((det / "metrics.json").read_text())
@@ -121,7 +121,7 @@ def scenenn_part(args: argparse.Namespace, work: Path, log: list[dict]) -> dict:
     if not (online / "model.safetensors").is_file():
         online = work / "semseg_shipped"
         shutil.rmtree(online, ignore_errors=True)
-        shutil.copytree(ASSETS / "semseg_synth_online_adapters", online)
+        shutil.copytree(shipped_path("semantic"), online)
     text = run([OL, "eval", str(online), "--data", str(prep), "--classes", "scenenn16",
                 "--quiet"], log)  # fmt: skip
     metrics = json.loads((online / "metrics.json").read_text())

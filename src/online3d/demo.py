@@ -36,13 +36,13 @@ from online3d.factory.perceivers import check_run
 from online3d.fileio import atomic_write_json
 from online3d.models.perception.instance import voxel_instances
 from online3d.perceiver import OnlinePerceiver
+from online3d.shipped import shipped_path
 from online3d.shipped_info import saved_benchmark
 from online3d.sparse import coords_to_keys
 
-ASSETS = Path(__file__).resolve().parent / "assets"
-ONLINE_CHECKPOINT = ASSETS / "semseg_synth_online_adapters"
-DET_ONLINE_CHECKPOINT = ASSETS / "det_synth_online_adapters_sv6000"
-INST_ONLINE_CHECKPOINT = ASSETS / "inst_synth_online_adapters"
+ONLINE_CHECKPOINT = shipped_path("semantic")
+DET_ONLINE_CHECKPOINT = shipped_path("detection")
+INST_ONLINE_CHECKPOINT = shipped_path("instance")
 DEMO_SEED = 90210
 """Seed of the demo scene: no training or validation scene uses it."""
 DEMO_SPEED = (0.05, 0.2)
