@@ -331,5 +331,3 @@ def build_parser() -> argparse.ArgumentParser:
     _add_models(sub)
     _add_config(sub)
     return parser
-
-

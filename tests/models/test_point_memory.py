@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from online3d.models.adapters.memory import PointMemory
@@ -79,13 +80,20 @@ def test_dequeue_drops_old_voxels_and_bounds_size():
     assert len(mem) == 50
 
 
-def test_neighbour_query_is_the_enlarged_box_per_batch():
-    g = torch.Generator().manual_seed(3)
+@pytest.mark.parametrize("scale", [1.0, 1.5, 2.5, 3.0, 4.0])
+@pytest.mark.parametrize("seed", [3, 4])
+def test_neighbour_query_is_the_enlarged_box_per_batch(scale, seed):
+    """Integer box bounds (the query's implementation) against the definition in floats:
+    voxel centres within the enlarged box; the box edges fall on voxel centres for some
+    scales and frames, which the integer bounds must keep."""
+    g = torch.Generator().manual_seed(seed)
     mem = PointMemory(5, max_voxels=10_000)
     coords, feats = random_frame(g, n=400, span=12)
     mem.merge(coords, feats, 0)
-    cur = torch.tensor([[0, 0, 0, 0], [0, 1, 2, 0], [1, -3, -3, -3], [1, -2, -3, -3]])
-    scale = 2.5
+    if seed == 3:
+        cur = torch.tensor([[0, 0, 0, 0], [0, 1, 2, 0], [1, -3, -3, -3], [1, -2, -3, -3]])
+    else:
+        cur = random_frame(g, n=6, span=4)[0]
     got = set(mem.neighbours(cur, scale).tolist())
     expect = set()
     for b in (0, 1):

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from online3d.sparse._patch import patch_spconv
+from online3d.sparse.kernel_map import submanifold_table
 
 try:
     from spconv.core import ConvAlgo
@@ -32,6 +33,11 @@ except ImportError as e:  # pragma: no cover - spconv is a dependency of the CPU
 patch_spconv()
 
 
+USE_TORCH_SUBM_MAPS = True
+"""3D submanifold layers (odd kernels) build their kernel map in torch
+(:func:`~online3d.sparse.kernel_map.submanifold_table`: a dense index volume, the same table
+as spconv's map, several times faster to build); False: spconv's ``get_indice_pairs``."""
+
 _GATHER_BUDGET = 1 << 23
 """Largest gathered block (elements) one chunk of :func:`_gather_gemm` materialises."""
 
@@ -43,7 +49,7 @@ def kernel_tables(
     num_out: int,
     subm: bool,
     inverse: bool,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Dense neighbour tables of a kernel map, for both directions of the convolution.
 
     Every (output site, offset) of a sparse convolution reads at most one input site and
@@ -60,25 +66,23 @@ def kernel_tables(
     Returns:
         ``gather (num_out, K)`` int64: input row read by each output at each offset, and
         ``scatter (num_in, K)`` int64: output row fed by each input at each offset; a missing
-        entry holds ``num_in`` (resp. ``num_out``), the row of an appended zero.
+        entry holds ``num_in`` (resp. ``num_out``), the row of an appended zero. A submanifold
+        map returns ``scatter=None``: it is ``gather`` read at the mirrored offsets.
     """
     kvol, width = pairs.shape[1], pairs.shape[2]
     src_row, dst_row = (1, 0) if inverse else (0, 1)
     gather = torch.full((num_out, kvol), num_in, dtype=torch.int64)
-    scatter = torch.full((num_in, kvol), num_out, dtype=torch.int64)
-    if subm:
-        ids = torch.arange(num_in, dtype=torch.int64)
-        gather[:, kvol // 2] = ids
-        scatter[:, kvol // 2] = ids
     valid = torch.arange(width).view(1, -1) < pair_num.view(-1, 1).long()  # (K, P)
     k = torch.arange(kvol).view(-1, 1).expand(-1, width)[valid]
     src = pairs[src_row][valid].long()
     dst = pairs[dst_row][valid].long()
     gather[dst, k] = src
+    if subm:
+        gather[:, kvol // 2] = torch.arange(num_in, dtype=torch.int64)
+        gather[src, kvol - 1 - k] = dst  # the mirrored offset K-1-k, stored implicitly
+        return gather, None
+    scatter = torch.full((num_in, kvol), num_out, dtype=torch.int64)
     scatter[src, k] = dst
-    if subm:  # the mirrored offset K-1-k, stored implicitly
-        gather[src, kvol - 1 - k] = dst
-        scatter[dst, kvol - 1 - k] = src
     return gather, scatter
 
 
@@ -123,7 +127,9 @@ def _gathered_t_mm(features: torch.Tensor, table: torch.Tensor, grad: torch.Tens
 
 class _TableConv(torch.autograd.Function):
     """Sparse convolution over neighbour tables; forward and both gradients are gathers and
-    GEMMs (no scatter-add), so they are deterministic for any thread count."""
+    GEMMs (no scatter-add), so they are deterministic for any thread count. A submanifold
+    layer passes ``scatter=None``: its scatter table is the gather table read at the mirrored
+    offsets (``scatter[i, k] = gather[i, K-1-k]``), built in the backward pass only."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -131,10 +137,11 @@ class _TableConv(torch.autograd.Function):
         features: torch.Tensor,
         weight: torch.Tensor,
         gather: torch.Tensor,
-        scatter: torch.Tensor,
+        scatter: torch.Tensor | None,
     ) -> torch.Tensor:
         c_out, kvol, c_in = weight.shape
-        ctx.save_for_backward(features, weight, gather, scatter)
+        ctx.mirrored = scatter is None
+        ctx.save_for_backward(features, weight, gather, gather if scatter is None else scatter)
         return _gather_gemm(features, gather, weight.permute(1, 2, 0).reshape(kvol * c_in, c_out))
 
     @staticmethod
@@ -146,6 +153,8 @@ class _TableConv(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
+            if ctx.mirrored:
+                scatter = gather.flip(1)
             w_t = weight.permute(1, 0, 2).reshape(kvol * c_out, c_in)
             grad_features = _gather_gemm(grad_out, scatter, w_t)
         if ctx.needs_input_grad[1]:
@@ -162,7 +171,7 @@ def _cached_tables(
     num_out: int,
     subm: bool,
     inverse: bool,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """:func:`kernel_tables`, kept on spconv's kernel-map record when there is one."""
     key = "_online3d_tables_inverse" if inverse else "_online3d_tables"
     cached = getattr(datas, key, None) if datas is not None else None
@@ -204,6 +213,7 @@ def cpu_conv_forward(m: Any, x: Any) -> Any:
 
     indice_dict = x.indice_dict.copy()
     datas = x.find_indice_pair(m.indice_key) if m.indice_key is not None else None
+    tables: tuple[torch.Tensor, torch.Tensor | None] | None = None
     if m.inverse:
         if datas is None:
             raise KeyError(
@@ -217,6 +227,24 @@ def cpu_conv_forward(m: Any, x: Any) -> Any:
             raise ValueError(f"indice_key {m.indice_key!r} is reused by a non-submanifold layer")
         out_ids, pairs, pair_num = datas.out_indices, datas.indice_pairs, datas.indice_pair_num
         out_shape = spatial_shape
+    elif (
+        USE_TORCH_SUBM_MAPS
+        and m.subm
+        and indices.shape[1] == 4
+        and all(k % 2 for k in m.kernel_size)
+    ):
+        out_ids, out_shape = indices, spatial_shape
+        gather = submanifold_table(indices, tuple(m.kernel_size), tuple(m.dilation))
+        pairs = torch.zeros((2, gather.shape[1], 0), dtype=torch.int32)
+        pair_num = torch.zeros((gather.shape[1],), dtype=torch.int32)
+        tables = (gather, None)
+        if m.indice_key is not None:
+            datas = indice_dict[m.indice_key] = IndiceData(
+                out_ids, indices, pairs, pair_num, spatial_shape, out_shape, is_subm=True,
+                algo=ConvAlgo.Native, ksize=m.kernel_size, stride=m.stride, padding=m.padding,
+                dilation=m.dilation,
+            )  # fmt: skip
+            datas._online3d_tables = tables  # type: ignore[attr-defined]
     else:
         if m.subm:
             out_shape = spatial_shape
@@ -257,9 +285,10 @@ def cpu_conv_forward(m: Any, x: Any) -> Any:
                 dilation=m.dilation,
             )
     num_out = int(out_ids.shape[0])
-    tables = _cached_tables(
-        datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
-    )
+    if tables is None:
+        tables = _cached_tables(
+            datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
+        )
     with torch.autocast("cpu", enabled=False):  # the inputs already have one dtype
         out = _TableConv.apply(features.contiguous(), weight, *tables)
     if bias is not None:

@@ -24,10 +24,29 @@ from typing import Any
 
 import torch
 
-from online3d.sparse import coords_to_keys, lookup
+from online3d.sparse.kernel_map import SiteIndex
 
 MERGE_RULES = ("max", "replace")
 """How a voxel present in memory and in the frame is merged: channel-wise max, or the frame's."""
+
+
+def box_voxel_bounds(coords: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integer corners of the voxels whose centres lie in the ``scale``-times enlarged box.
+
+    The box of voxels ``coords`` (N, 3) spans ``[min, max + 1]``; enlarged about its centre
+    ``c`` to half-size ``h`` it holds voxel ``v`` when ``|v + 0.5 - c| <= h`` on every axis,
+    i.e. ``ceil(c - h - 0.5) <= v <= floor(c + h - 0.5)``.
+
+    Returns:
+        (3,) int64 ``lo`` and ``hi``, inclusive.
+    """
+    c = coords.to(torch.float64)
+    lo, hi = c.min(0).values, c.max(0).values + 1.0
+    centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
+    return (
+        torch.ceil(centre - half - 0.5).to(torch.int64),
+        torch.floor(centre + half - 0.5).to(torch.int64),
+    )
 
 
 class PointMemory:
@@ -71,9 +90,6 @@ class PointMemory:
     def __len__(self) -> int:
         return int(self.coords.shape[0])
 
-    def _keys(self, coords: torch.Tensor) -> torch.Tensor:
-        return coords_to_keys(coords[:, 1:], coords[:, 0])
-
     def merge(self, coords: torch.Tensor, features: torch.Tensor, t: int) -> torch.Tensor:
         """Merge a frame's voxels (by :attr:`merge_rule`) and tag them with ``t``.
 
@@ -91,7 +107,7 @@ class PointMemory:
             self.features = self.features.to(device=dev, dtype=features.dtype)
             self.timestamps = self.timestamps.to(dev)
         coords = coords.to(device=dev, dtype=torch.int64)
-        rows = lookup(self._keys(self.coords), self._keys(coords))
+        rows = self._rows_of(coords)
         old = rows >= 0
         new = ~old
         n_old = len(self)
@@ -113,6 +129,19 @@ class PointMemory:
         out_rows = rows.clone()
         out_rows[new] = torch.arange(n_old, n_old + int(new.sum()), device=dev)
         return self._dequeue(t, out_rows)
+
+    def _rows_of(self, coords: torch.Tensor) -> torch.Tensor:
+        """(N,) memory row of each of the frame's unique voxels ``coords`` (N, 4), -1 where
+        absent: the memory voxels are looked up in an index of the frame's box, so the cost is
+        one pass over the memory, not a sort of it."""
+        if len(self) == 0 or len(coords) == 0:
+            return torch.full((len(coords),), -1, dtype=torch.int64, device=coords.device)
+        index = SiteIndex(coords)
+        frame_row = index.rows(self.coords)  # (M,), N where the memory voxel is not in the frame
+        hit = frame_row < len(coords)
+        rows = torch.full((len(coords),), -1, dtype=torch.int64, device=coords.device)
+        rows[frame_row[hit]] = torch.nonzero(hit).squeeze(1)
+        return rows
 
     def _dequeue(self, t: int, rows: torch.Tensor) -> torch.Tensor:
         if len(self) <= self.max_voxels:
@@ -145,11 +174,9 @@ class PointMemory:
         coords = coords.to(self.coords.device)
         inside = torch.zeros(len(self), dtype=torch.bool, device=self.coords.device)
         for b in torch.unique(coords[:, 0]).tolist():
-            c = coords[coords[:, 0] == b, 1:].to(torch.float64)
-            lo, hi = c.min(0).values, c.max(0).values + 1.0  # voxel extents
-            centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
-            m = self.coords[:, 1:].to(torch.float64) + 0.5  # voxel centres
-            inside |= (self.coords[:, 0] == b) & ((m - centre).abs() <= half).all(1)
+            lo, hi = box_voxel_bounds(coords[coords[:, 0] == b, 1:], scale)
+            xyz = self.coords[:, 1:]
+            inside |= (self.coords[:, 0] == b) & ((xyz >= lo) & (xyz <= hi)).all(1)
         return torch.nonzero(inside).squeeze(1)
 
     def detach_(self) -> None:

@@ -15,7 +15,8 @@ from online3d.models.adapters.memory import MERGE_RULES, PointMemory
 from online3d.models.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
-from online3d.sparse.gather import SiteTable, submanifold_at
+from online3d.sparse.gather import reach_region, submanifold_at
+from online3d.sparse.kernel_map import SiteIndex
 
 
 class MemoryAggregation(nn.Module):
@@ -56,9 +57,13 @@ class MemoryAggregation(nn.Module):
         """
         if self.training:
             raise RuntimeError("MemoryAggregation.forward_at is for inference (eval mode)")
-        table = SiteTable(coords)
-        a = self.local_bn(submanifold_at(self.local.weight, 1, features, table, sites)).relu()
-        b = self.wide_bn(submanifold_at(self.wide.weight, 3, features, table, sites)).relu()
+        # one index of the neighbour voxels the sites can reach (the wide branch reads 3
+        # voxels away), shared by both branches
+        reach = 3
+        lo, hi = reach_region(sites, reach)
+        index = SiteIndex(coords, lo, hi, margin=reach)
+        a = self.local_bn(submanifold_at(self.local.weight, 1, features, index, sites)).relu()
+        b = self.wide_bn(submanifold_at(self.wide.weight, 3, features, index, sites)).relu()
         pooled = features.new_zeros((batch_size, features.shape[1])).index_add(
             0, coords[:, 0], features
         )
