@@ -156,3 +156,20 @@ def test_fusion_point_receives_its_pixel_feature():
     s2 = sample_image_features(fmap2, centre, torch.zeros(2, dtype=torch.long), stride=2)
     assert torch.allclose(s2[0], fmap2[0, :, 1, 1], atol=1e-5)
     assert torch.allclose(s2[1], fmap2[0, :, 2, 3], atol=1e-5)
+
+
+def test_inference_image_sampling_equals_grid_sample():
+    """Without autograd the fusion reads four row gathers instead of grid_sample: the same
+    values (within 1e-5) inside, on and beyond the image border, for two images."""
+    g = torch.Generator().manual_seed(0)
+    fmap = torch.randn(2, 8, 30, 40, generator=g)
+    uv = torch.cat([torch.rand(600, 1, generator=g) * 200 - 20,
+                    torch.rand(600, 1, generator=g) * 150 - 15], 1)  # fmt: skip
+    batch = torch.randint(0, 2, (600,), generator=g)
+    with torch.no_grad():
+        fast = sample_image_features(fmap, uv, batch, stride=4)
+    ref = sample_image_features(fmap.clone().requires_grad_(True), uv, batch, stride=4)
+    assert ref.requires_grad  # the reference took grid_sample's path
+    assert torch.allclose(fast, ref.detach(), atol=1e-5)
+    outside = (uv[:, 0] < -3) | (uv[:, 0] > 162) | (uv[:, 1] < -3) | (uv[:, 1] > 122)
+    assert outside.any() and fast[outside].abs().max() == 0

@@ -38,7 +38,7 @@ USE_TORCH_SUBM_MAPS = True
 (:func:`~online3d.sparse.kernel_map.submanifold_table`: a dense index volume, the same table
 as spconv's map, several times faster to build); False: spconv's ``get_indice_pairs``."""
 
-_GATHER_BUDGET = 1 << 23
+_GATHER_BUDGET = 1 << 19
 """Largest gathered block (elements) one chunk of :func:`_gather_gemm` materialises."""
 
 

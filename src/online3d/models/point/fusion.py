@@ -30,6 +30,8 @@ def sample_image_features(
     Returns:
         (P, C) features; points outside the image get zeros.
     """
+    if not (torch.is_grad_enabled() and feature_map.requires_grad):
+        return _bilinear_gather(feature_map, uv, batch, stride)
     B, C, h, w = feature_map.shape
     out = feature_map.new_zeros((len(uv), C))
     # align_corners=False: feature cell j covers pixels [j*s, (j+1)*s); centre (j+0.5)*s - 0.5
@@ -45,6 +47,38 @@ def sample_image_features(
             align_corners=False,
         )  # fmt: skip
         out = out.index_copy(0, sel, s.view(C, -1).t())
+    return out
+
+
+def _bilinear_gather(
+    feature_map: torch.Tensor, uv: torch.Tensor, batch: torch.Tensor, stride: int
+) -> torch.Tensor:
+    """:func:`sample_image_features` without autograd (inference): the same bilinear weights
+    and zero padding as ``grid_sample(align_corners=False)``, read as four row gathers from a
+    channels-last copy of the map (grid_sample reads one channel plane at a time, and the
+    per-image scatter of its transposed output was as slow again)."""
+    B, C, h, w = feature_map.shape
+    flat = feature_map.permute(0, 2, 3, 1).reshape(B * h * w, C)
+    flat = torch.cat([flat, flat.new_zeros((1, C))])  # the row of absent corners
+    # the pixel centre (u + 0.5) / stride - 0.5 in feature cells, as grid_sample unnormalises
+    gx = (uv[:, 0] + 0.5) / (stride * w) * 2 - 1
+    gy = (uv[:, 1] + 0.5) / (stride * h) * 2 - 1
+    ix = (gx.to(feature_map.dtype) + 1) * (w / 2) - 0.5  # grid_sample's CPU kernel's order
+    iy = (gy.to(feature_map.dtype) + 1) * (h / 2) - 0.5
+    x0, y0 = torch.floor(ix), torch.floor(iy)
+    fx, fy = ix - x0, iy - y0
+    x0, y0 = x0.to(torch.int64), y0.to(torch.int64)
+    base = batch.to(torch.int64) * (h * w)
+    out = None
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            xx, yy = x0 + dx, y0 + dy
+            ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+            row = torch.where(ok, base + yy * w + xx, B * h * w)
+            term = flat.index_select(0, row) * (wx * wy)[:, None]
+            out = term if out is None else out + term
+    if out is None:  # pragma: no cover - the loop always runs
+        raise AssertionError
     return out
 
 
