@@ -21,7 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -209,6 +209,21 @@ def _frame_index(frame: object) -> int:
         return -1
 
 
+M = TypeVar("M", bound=torch.nn.Module)
+
+
+def _for_inference(model: M, device: torch.device) -> M:
+    """``model`` on ``device`` in eval mode; on the CPU its image convolutions' weights go
+    channels-last (oneDNN then runs the image networks in that layout, 10-15 % faster here;
+    the sparse layers' 5D weights are untouched)."""
+    model = model.to(device).eval()
+    if device.type == "cpu":
+        for m in model.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+    return model
+
+
 class OnlinePerceiver:
     """Online perception of a posed RGB-D stream.
 
@@ -248,9 +263,9 @@ class OnlinePerceiver:
                 "model's boxes are the detection output)"
             )
         self.device = torch.device(device)
-        self.model = None if model is None else model.to(self.device).eval()
-        self.detector = None if detector is None else detector.to(self.device).eval()
-        self.instances = None if instances is None else instances.to(self.device).eval()
+        self.model = None if model is None else _for_inference(model, self.device)
+        self.detector = None if detector is None else _for_inference(detector, self.device)
+        self.instances = None if instances is None else _for_inference(instances, self.device)
         self.preprocess = preprocess or PreprocessConfig(num_points=20000)
         classes = 1 if model is None else model.num_classes
         self.fusion = SemanticFusion(classes, fusion_voxel, max_scene_voxels)
