@@ -73,6 +73,7 @@ def test_project_memory_matches_naive_loop():
             ref[key] = torch.maximum(ref[key], f) if key in ref else f
     got = {tuple(s): f for s, f in zip(sites.tolist(), feats, strict=True)}
     assert got.keys() == ref.keys() and len(got) > 10
+    assert sites.tolist() == sorted(sites.tolist())  # (b, row, col) order, each site once
     for k in ref:
         assert torch.allclose(got[k], ref[k])
 

@@ -112,13 +112,19 @@ def project_memory(
     if not bool(ok.any()):
         return None
     feats = memory.features[ok]
-    keys = torch.stack([b[ok], py[ok], px[ok]], dim=1)
-    uniq, inv = torch.unique(keys, dim=0, return_inverse=True)
+    # one cell per (image, row, col): a dense max-pool over the (small) feature grid, then its
+    # touched cells in (b, row, col) order; no sort of the projected voxels
+    cell = (b[ok] * h + py[ok]) * w + px[ok]
+    batch_size = int(K.shape[0])
     c = feats.shape[1]
-    pooled = feats.new_full((len(uniq), c), float("-inf")).scatter_reduce(
-        0, inv.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
+    grid = feats.new_full((batch_size * h * w, c), float("-inf")).scatter_reduce(
+        0, cell.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
     )
-    return uniq, pooled
+    touched = torch.zeros(batch_size * h * w, dtype=torch.bool, device=cell.device)
+    touched[cell] = True
+    sites = torch.nonzero(touched).squeeze(1)
+    uniq = torch.stack([sites // (h * w), (sites // w) % h, sites % w], dim=1)
+    return uniq, grid.index_select(0, sites)
 
 
 class MemoryTo2DAdapter(nn.Module):
