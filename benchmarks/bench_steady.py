@@ -4,15 +4,16 @@ with a per-stage profile.
 Streams one stream (a generated 200-keyframe SynthRooms scan, or ``--input`` any sequence the
 readers know) through two perceivers holding the same semantic and detection models, online
 (with their adapters and memories) and single-view (the same checkpoints without adapters),
-with ``--gather`` a third (online with the point adapters' gather read), rotating which goes
-first frame by frame, and records each step's wall time and the time
+with ``--full-block`` a third (online with the point adapters' block computed over every
+neighbour voxel, as in training, instead of their default read at the frame's voxels),
+rotating which goes first frame by frame, and records each step's wall time and the time
 spent in each stage (forward hooks on each model, its image network, point network, early
 fusion, head and every adapter; inclusive: a stage that runs inside another is counted in both;
 "rest" is the step minus the two models' forwards: preprocessing, box decoding, scene
 fusion). Medians over keyframes 1-20, 90-110 and 180-200 (1-based), the online / single-view
 ratio per window, and the online step's drift (window 180-200 over window 1-20):
 
-    .venv/bin/python benchmarks/bench_steady.py --gather             # -> bench_steady.json
+    .venv/bin/python benchmarks/bench_steady.py --full-block         # -> bench_steady.json
     .venv/bin/python benchmarks/bench_steady.py --input scan.sens --every 20
 
 Timings are of this machine at the time: compare the ratios of one run. 2 threads, 20k points.
@@ -113,23 +114,24 @@ def main() -> int:
     ap.add_argument("--keyframes", type=int, default=200, help="keyframes streamed")
     ap.add_argument("--points", type=int, default=20000, help="points per frame")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
-    ap.add_argument("--gather", action="store_true",
-                    help="a third perceiver: the online one with the point adapters' gather "
-                         "read (read_at_frame), timed in the same run")  # fmt: skip
+    ap.add_argument("--full-block", action="store_true",
+                    help="a third perceiver: the online one with the point adapters' block "
+                         "over every neighbour voxel (read_at_frame off), timed in the same "
+                         "run")  # fmt: skip
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_steady.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     perceivers = {
         kind: OnlinePerceiver.from_checkpoint(args.semantic, num_points=args.points,
                                               detector=args.detector, single_view=kind == "sv")
-        for kind in ("online", "sv") + (("gather",) if args.gather else ())
+        for kind in ("online", "sv") + (("full",) if args.full_block else ())
     }  # fmt: skip
-    if args.gather:
-        p = perceivers["gather"]
+    if args.full_block:
+        p = perceivers["full"]
         for model in (p.model, p.detector):
             for m in model.modules():
                 if isinstance(m, PointMemoryAdapter):
-                    m.read_at_frame = True
+                    m.read_at_frame = False
     timers = {k: StageTimer(p) for k, p in perceivers.items()}
     frames, source = _frames(args)
     rows: dict[str, list[dict[str, float]]] = {k: [] for k in perceivers}
@@ -158,8 +160,8 @@ def main() -> int:
     for w, (lo, hi) in windows.items():
         entry = {kind: {k: _median(rows[kind], k, lo, hi) for k in keys} for kind in rows}
         entry["ratio"] = entry["online"]["step"] / entry["sv"]["step"]
-        if "gather" in entry:
-            entry["gather_over_online"] = entry["gather"]["step"] / entry["online"]["step"]
+        if "full" in entry:
+            entry["full_over_online"] = entry["full"]["step"] / entry["online"]["step"]
         result["windows"][w] = entry
     first, last = next(iter(windows)), list(windows)[-1]
     result["online_drift"] = (result["windows"][last]["online"]["step"]
@@ -168,8 +170,8 @@ def main() -> int:
     result["provenance"] = provenance([args.semantic, args.detector], None, command=sys.argv)
     print(f"{'window':>8} {'online':>9} {'single-view':>12} {'ratio':>6}")
     for w, e in result["windows"].items():
-        extra = (f"  gather read {1000 * e['gather']['step']:.0f} ms "
-                 f"({e['gather_over_online']:.2f} x online)" if "gather" in e else "")
+        extra = (f"  full block {1000 * e['full']['step']:.0f} ms "
+                 f"({e['full_over_online']:.2f} x online)" if "full" in e else "")
         print(f"{w:>8} {1000 * e['online']['step']:7.0f} ms {1000 * e['sv']['step']:9.0f} ms "
               f"{e['ratio']:6.2f}{extra}")  # fmt: skip
     print(f"online drift ({last} / {first}): {result['online_drift']:.2f}")

@@ -107,11 +107,13 @@ class PointMemoryAdapter(nn.Module):
         self.queue_length = queue_length
         self.memory_merge = memory_merge
         self.block = MemoryAggregation(channels)
-        self.read_at_frame = False
-        """True: inference computes the block at the frame's voxels only, by a gather
-        convolution (the same outputs within 1e-5). Off by default: on the shipped models the
-        online step with it measured 1.19-1.30x the step with the block over every neighbour
-        voxel, early and late in a 200-keyframe stream (benchmarks/results/bench_steady.json)."""
+        self.read_at_frame = True
+        """True (default): inference computes the block at the frame's voxels only, by a
+        gather convolution over an index of the region those voxels reach (the same outputs
+        within 1e-5; the cost follows the frame, not the memory). False: the block over every
+        neighbour voxel, as in training. With the torch kernel maps the gather read measured
+        0.89-1.00x the full block's online step over a 200-keyframe stream
+        (benchmarks/results/bench_steady.json)."""
 
     def new_memory(self) -> PointMemory:
         return PointMemory(self.channels, self.max_voxels, self.queue_length, self.memory_merge)
