@@ -15,8 +15,10 @@ scores the run trained in the ScanNet part (else the shipped segmenter) over Sce
 classes with ``online3d eval`` and ``online3d benchmark`` (the paper trains on ScanNet and
 tests on SceneNN).
 
-Needs ``runs/semseg_synth_sv`` (``online3d export --single-view
-src/online3d/assets/semseg_synth_online_adapters runs/semseg_synth_sv``). Writes
+Needs ``runs/semseg_synth_sv``, the 2,000-step MkNet-SV (``online3d train
+configs/semseg_synth_sv.json``, or ``online3d export --single-view`` of the segmenter shipped
+until December 2026: ``git checkout f98e98e --
+src/online3d/assets/semseg_synth_online_adapters``). Writes
 ``benchmarks/results/paper_protocol_e2e.json`` (the commands, their seconds and the tables'
 figures) and prints each table.
 """

@@ -339,6 +339,14 @@ def previous_detection_sv1500() -> str:
     return _online_table("previous/online_detection_sv1500.json", None, "mAP@0.25", "mAP@0.5")
 
 
+def previous_semseg_sv2000() -> str:
+    return _online_table("previous/online_semseg_sv2000.json", None, "mIoU", "mAcc")
+
+
+def curve_semseg_sv3k() -> str:
+    return _sv_curve("curve_semseg_sv3k.json", ("mIoU",))
+
+
 def oracle_detection() -> str:
     """The ground-truth oracle rows of the detection benchmark."""
     d = _load("oracle_detection.json")
@@ -498,6 +506,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_det_sv": curve_det_sv,
     "curve_semseg_sv": curve_semseg_sv,
     "previous_detection_sv1500": previous_detection_sv1500,
+    "previous_semseg_sv2000": previous_semseg_sv2000,
+    "curve_semseg_sv3k": curve_semseg_sv3k,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,
     "lookalike_semseg": lookalike_semseg,
