@@ -1,4 +1,4 @@
-"""Merge semantic benchmark tables measured in separate processes into one, rows in a chosen order.
+"""Merge benchmark tables measured in separate processes into one, rows in a chosen order.
 
 Two ``online3d benchmark --append`` runs on one table cannot overlap (the second refuses to
 overwrite what the first wrote), and ``--append`` puts new rows last. Measure the rows into
@@ -9,7 +9,8 @@ separate ``--out`` files side by side instead (``--threads 1`` each on two cores
 
 Every part must share the table's protocol (task, scenes, points, columns; checked by the same
 rule as ``--append``); each row keeps the provenance its own run recorded. A part's row with
-the name of a row already in the table replaces it. The table text and the PNG are redrawn.
+the name of a row already in the table replaces it. The table text and the PNGs are redrawn.
+Semantic and detection tables.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from online3d.eval.benchmark import format_benchmark, merge_results, save_result  # noqa: E402
+from online3d.eval.detection_benchmark import (  # noqa: E402
+    format_detection_benchmark,
+    plot_result,
+)
 
 
 def ordered(result: dict, order: list[str]) -> dict:
@@ -49,27 +54,25 @@ def main() -> int:
     args = ap.parse_args()
     path = args.into.with_suffix(".json")
     result = json.loads(path.read_text())
-    if result.get("task") != "semseg":
-        raise SystemExit(f"{path}: only semantic tables (task semseg), got {result.get('task')}")
+    task = result.get("task")
+    if task not in ("semseg", "detection"):
+        raise SystemExit(f"{path}: only semantic and detection tables, got task {task!r}")
     for part in args.part:
         part_path = part.with_suffix(".json")
         result = merge_results(result, json.loads(part_path.read_text()), str(part_path))
     result = ordered(result, args.order)
-    result["table"] = format_benchmark(result)
+    if task == "semseg":
+        result["table"] = format_benchmark(result)
+        plots = {"mIoU": args.into.with_suffix(".png")}
+    else:
+        result["table"] = format_detection_benchmark(result)
+        plots = {"mAP@0.25": args.into.with_suffix(".png"),
+                 "mAP@0.5": args.into.with_name(args.into.name + "_map50.png")}  # fmt: skip
     save_result(args.into, result)
-    from online3d.viz.plots import plot_benchmark
-
-    plot_benchmark(
-        {
-            "columns": result["columns"],
-            "rows": {n: [100 * p[c]["mIoU"] for c in result["columns"]]
-                     for n, p in result["results"].items()},
-            "metric": "mIoU (%)",
-        },
-        args.into.with_suffix(".png"),
-    )  # fmt: skip
+    for key, png in plots.items():
+        plot_result(result, key, png)
     print(result["table"])
-    print(f"wrote {path} and {args.into.with_suffix('.png')}")
+    print(f"wrote {path} and {', '.join(str(p) for p in plots.values())}")
     return 0
 
 
