@@ -214,8 +214,8 @@ M = TypeVar("M", bound=torch.nn.Module)
 
 def _for_inference(model: M, device: torch.device) -> M:
     """``model`` on ``device`` in eval mode; on the CPU its image convolutions' weights go
-    channels-last (oneDNN then runs the image networks in that layout, 10-15 % faster here;
-    the sparse layers' 5D weights are untouched)."""
+    channels-last (oneDNN then runs the image networks in that layout, which was faster in a
+    micro-timing here; the sparse layers' 5D weights are untouched)."""
     model = model.to(device).eval()
     if device.type == "cpu":
         for m in model.modules():

@@ -73,6 +73,13 @@ def test_layer_output_and_gradients_equal_with_either_map(monkeypatch):
     backward reads the mirrored gather table instead of a scatter table)."""
     idx = sites(4, n=400, size=10, batch=2)
     layer = SubMConv3d(5, 7, 3, dilation=2, bias=True).double()
+    built = []  # the torch map must really be the one used when the flag is on
+
+    def counted(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        built.append(True)
+        return submanifold_table(*args, **kwargs)
+
+    monkeypatch.setattr(cpu_conv, "submanifold_table", counted)
     results = []
     for flag in (False, True):
         monkeypatch.setattr(cpu_conv, "USE_TORCH_SUBM_MAPS", flag)
@@ -82,5 +89,6 @@ def test_layer_output_and_gradients_equal_with_either_map(monkeypatch):
         y = layer(SparseConvTensor(f, idx, [10, 10, 10], 2))
         (y.features * torch.arange(7.0, dtype=torch.float64)).sum().backward()
         results.append((y.features.detach(), f.grad, layer.weight.grad.clone()))
+        assert len(built) == int(flag)  # spconv's map without the flag, ours with it
     for a, b in zip(*results, strict=True):
         assert torch.equal(a, b)

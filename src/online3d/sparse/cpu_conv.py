@@ -36,7 +36,8 @@ patch_spconv()
 USE_TORCH_SUBM_MAPS = True
 """3D submanifold layers (odd kernels) build their kernel map in torch
 (:func:`~online3d.sparse.kernel_map.submanifold_table`: a dense index volume, the same table
-as spconv's map, several times faster to build); False: spconv's ``get_indice_pairs``."""
+as spconv's map, without converting spconv's pair format); False: spconv's
+``get_indice_pairs``."""
 
 _GATHER_BUDGET = 1 << 19
 """Largest gathered block (elements) one chunk of :func:`_gather_gemm` materialises."""

@@ -57,13 +57,15 @@ class MemoryAggregation(nn.Module):
         """
         if self.training:
             raise RuntimeError("MemoryAggregation.forward_at is for inference (eval mode)")
-        # one index of the neighbour voxels the sites can reach (the wide branch reads 3
-        # voxels away), shared by both branches
-        reach = 3
+        # one index of the neighbour voxels the sites can reach (the wide branch's 3x3x3
+        # kernel at its dilation reads farthest), shared by both branches
+        reach = int(max(self.wide.dilation))
         lo, hi = reach_region(sites, reach)
         index = SiteIndex(coords, lo, hi, margin=reach)
-        a = self.local_bn(submanifold_at(self.local.weight, 1, features, index, sites)).relu()
-        b = self.wide_bn(submanifold_at(self.wide.weight, 3, features, index, sites)).relu()
+        local, wide = self.local, self.wide
+        a = submanifold_at(local.weight, local.dilation[0], features, index, sites)
+        b = submanifold_at(wide.weight, wide.dilation[0], features, index, sites)
+        a, b = self.local_bn(a).relu(), self.wide_bn(b).relu()
         pooled = features.new_zeros((batch_size, features.shape[1])).index_add(
             0, coords[:, 0], features
         )
@@ -111,9 +113,9 @@ class PointMemoryAdapter(nn.Module):
         """True (default): inference computes the block at the frame's voxels only, by a
         gather convolution over an index of the region those voxels reach (the same outputs
         within 1e-5; the cost follows the frame, not the memory). False: the block over every
-        neighbour voxel, as in training. With the torch kernel maps the gather read measured
-        0.89-1.00x the full block's online step over a 200-keyframe stream
-        (benchmarks/results/bench_steady.json)."""
+        neighbour voxel, as in training. With the torch kernel maps the gather read's online
+        step measured 0.93x the full block's (median per-frame ratio over a 200-keyframe
+        stream, benchmarks/results/steady_runs/f06cadc_run1.json)."""
 
     def new_memory(self) -> PointMemory:
         return PointMemory(self.channels, self.max_voxels, self.queue_length, self.memory_merge)

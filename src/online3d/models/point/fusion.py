@@ -69,17 +69,14 @@ def _bilinear_gather(
     fx, fy = ix - x0, iy - y0
     x0, y0 = x0.to(torch.int64), y0.to(torch.int64)
     base = batch.to(torch.int64) * (h * w)
-    out = None
+    terms = []
     for dy, wy in ((0, 1 - fy), (1, fy)):
         for dx, wx in ((0, 1 - fx), (1, fx)):
             xx, yy = x0 + dx, y0 + dy
             ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
             row = torch.where(ok, base + yy * w + xx, B * h * w)
-            term = flat.index_select(0, row) * (wx * wy)[:, None]
-            out = term if out is None else out + term
-    if out is None:  # pragma: no cover - the loop always runs
-        raise AssertionError
-    return out
+            terms.append(flat.index_select(0, row) * (wx * wy)[:, None])
+    return sum(terms[1:], terms[0])  # corners summed in grid_sample's order
 
 
 class ImageFusion(nn.Module):
