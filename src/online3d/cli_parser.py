@@ -100,6 +100,15 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
         "and context tell them apart",
     )
     p.add_argument(
+        "--sensor",
+        choices=("kinect", "structured-light", "stereo", "mixed"),
+        default="kinect",
+        help="depth / colour sensor profile: kinect (Gaussian depth noise, the default); "
+        "structured-light (Kinect v1-like) and stereo (RealSense D435-like): noise and steps "
+        "in inverse depth, occlusion shadows, blob holes, white balance / gamma / brightness "
+        "per frame; mixed: one of the three per scene",
+    )
+    p.add_argument(
         "--layout", choices=("export", "scannet-raw", "scenenn", "realsense"), default="export",
         help="export: the ScanNet export layout the data set readers read; "
         "scannet-raw: ScanNet's download layout (scans/<scene>/<scene>.sens, meshes, "

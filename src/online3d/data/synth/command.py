@@ -24,6 +24,7 @@ def run_synth_command(args: argparse.Namespace) -> int:
             pose_jitter=args.pose_jitter,
             speed=tuple(args.speed),
             lookalikes=args.lookalikes,
+            sensor_profile=getattr(args, "sensor", "kinect"),
         )
         layout = getattr(args, "layout", "export")
         raw = layout == "scannet-raw"
@@ -54,6 +55,8 @@ def run_synth_command(args: argparse.Namespace) -> int:
         else f"{config.frames}-{config.frames_max}"
     )  # fmt: skip
     mode = ", look-alike classes" if config.lookalikes else ""
+    if config.sensor_profile != "kinect":
+        mode += f", {config.sensor_profile} sensor"
     mode += ", ScanNet download layout (unaligned; run `online3d prepare scannet`)" if raw else ""
     if layout == "realsense":
         mode += (", RealSense recordings (<scene>.db3, ground-truth poses in <scene>.poses.txt;"

@@ -28,7 +28,14 @@ from online3d.data.synth.preview import write_preview
 from online3d.data.synth.primitives import PrimitiveSet, SceneObject, object_boxes, pack
 from online3d.data.synth.recipes import Layout, sample_layout
 from online3d.data.synth.render import RayCaster, surface_rgb
-from online3d.data.synth.sensor import SensorModel, camera_rgb, jitter_pose, measure_depth
+from online3d.data.synth.sensor import (
+    SENSOR_PROFILES,
+    SensorModel,
+    camera_rgb,
+    jitter_color,
+    jitter_pose,
+    measure_depth,
+)
 from online3d.data.synth.surface import scene_cloud
 from online3d.data.synth.trajectory import scan_path
 
@@ -57,6 +64,11 @@ class SynthConfig:
             refrigerators and doors / windows / pictures are built by one grammar per
             group, so their class is told only by extent, placement and context
             (:mod:`online3d.data.synth.lookalike`); the layout is the same as without.
+        sensor: the depth / colour sensor profile
+            (:data:`~online3d.data.synth.sensor.SENSOR_PROFILES`: ``kinect``, the model
+            every data set so far used; ``structured-light``; ``stereo``), or ``mixed``:
+            each scene draws one of the three from its seed and index. Layout, trajectory
+            and labels do not depend on it.
     """
 
     frames: int = 300
@@ -77,8 +89,14 @@ class SynthConfig:
     point_spacing: float = 0.02
     jpeg_quality: int = 90
     lookalikes: bool = False
+    sensor_profile: str = "kinect"
 
     def __post_init__(self) -> None:
+        if self.sensor_profile not in (*SENSOR_PROFILES, "mixed"):
+            raise ValueError(
+                f"SynthConfig: sensor profile {self.sensor_profile!r} unknown; use one of "
+                f"{', '.join([*SENSOR_PROFILES, 'mixed'])}"
+            )
         if self.frames < 1 or self.width < 8 or self.height < 8:
             raise ValueError(
                 f"SynthConfig: need frames >= 1 and an image of at least 8x8, got "
@@ -104,7 +122,13 @@ class SynthConfig:
             ]
         )
 
-    def sensor(self) -> SensorModel:
+    def sensor(self, profile: str | None = None) -> SensorModel:
+        """The sensor model of ``profile`` (default ``sensor_profile``; ``mixed`` is resolved
+        per scene by :class:`SynthScene`, so it needs a named profile here)."""
+        name = self.sensor_profile if profile is None else profile
+        if name not in SENSOR_PROFILES:
+            raise ValueError(f"SynthConfig.sensor: give one of {list(SENSOR_PROFILES)}, got "
+                             f"{name!r}")  # fmt: skip
         return SensorModel(
             self.depth_noise,
             self.dropout,
@@ -114,6 +138,7 @@ class SynthConfig:
             self.dropout_rate,
             rgb_noise=self.rgb_noise,
             pose_jitter=self.pose_jitter,
+            **SENSOR_PROFILES[name],
         )
 
 
@@ -153,6 +178,11 @@ class SynthScene:
             layout.size[:2],
         )
         self.K = config.K()
+        self.sensor_profile = config.sensor_profile
+        if self.sensor_profile == "mixed":
+            names = list(SENSOR_PROFILES)
+            pick = np.random.default_rng([seed, index, 7]).integers(len(names))
+            self.sensor_profile = names[int(pick)]
         self._caster = RayCaster(self.prims, self.K, config.width, config.height)
 
     @classmethod
@@ -200,9 +230,11 @@ class SynthScene:
         cos_inc[m] = np.abs(np.einsum("ij,ij->i", normals, rays)) / np.linalg.norm(rays, axis=1)
         drop = np.zeros((h, w))
         drop[m] = self.prims.mat_dropout[pid]
-        sensor = self.config.sensor()
+        sensor = self.config.sensor(self.sensor_profile)
         noise_rng = np.random.default_rng([self.seed, self.index, 2, f])
-        depth = measure_depth(hits.depth, cos_inc, drop, noise_rng, sensor)
+        profile_rng = np.random.default_rng([self.seed, self.index, 6, f])
+        depth = measure_depth(hits.depth, cos_inc, drop, noise_rng, sensor, float(self.K[0, 0]),
+                              profile_rng)  # fmt: skip
         label20 = np.full((h, w), IGNORE_LABEL, dtype=np.int64)
         label20[m] = self.prims.label20[pid]
         nyu40 = np.zeros((h, w), dtype=np.uint16)
@@ -212,9 +244,8 @@ class SynthScene:
         T_wc = jitter_pose(
             T, np.random.default_rng([self.seed, self.index, 3, f]), self.config.pose_jitter
         )
-        return SynthView(
-            f, camera_rgb(lin, noise_rng, sensor), depth, hits.depth, label20, nyu40, inst, T, T_wc
-        )
+        rgb = jitter_color(camera_rgb(lin, noise_rng, sensor), profile_rng, sensor.color_jitter)
+        return SynthView(f, rgb, depth, hits.depth, label20, nyu40, inst, T, T_wc)
 
     def frames(self) -> Iterator[Frame]:
         """The scan as validated Frames (semantic = SCANNET20 index, instance 0 = none)."""
@@ -285,6 +316,7 @@ class SynthScene:
             "seed": self.seed,
             "index": self.index,
             "room_type": self.room_type,
+            "sensor": self.sensor_profile,
             "room_size": [round(float(v), 6) for v in self.room_size],
             "frames": self.config.frames,
             "width": self.config.width,
