@@ -23,20 +23,25 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from render_common import RESULTS, ROOT, load, pct  # noqa: E402
+from render_training import (  # noqa: E402
+    curve_det_sv,
+    curve_detection,
+    curve_semseg,
+    curve_semseg_sv,
+    curve_semseg_sv3k,
+    sensor_profiles,
+    sensor_shift,
+)
+
 LEGACY_MARK = " †"
 BLOCK = re.compile(
     r"(<!-- results:(?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S
 )
 
 
-def _load(name: str) -> dict[str, Any]:
-    return json.loads((RESULTS / name).read_text())
-
-
-def _pct(x: float | None) -> str:
-    return "-" if x is None else f"{100 * x:.1f}"
+_load, _pct = load, pct
 
 
 def _rows(new: str, legacy: str | None) -> list[tuple[str, dict[str, Any], dict[str, Any], bool]]:
@@ -301,50 +306,12 @@ def valset() -> str:
     )
 
 
-def curve_detection() -> str:
-    return _curve("curve_detection.json", "mAP@0.25")
-
-
-def curve_semseg() -> str:
-    return _curve("curve_semseg.json", "mIoU")
-
-
-def _sv_curve(path: str, metrics: tuple[str, ...]) -> str:
-    """A single-view / offline learning curve: one row per scored step, the first column's
-    metrics and the mean training loss since the previous point, then the references."""
-    d = _load(path)
-    col = d["protocol"]["columns"][0]
-    head = " / ".join(metrics)
-    lines = [f"| training steps | {head} (%), `{col}` | training loss (mean since the previous "
-             "point) |", "|---:|---:|---:|"]  # fmt: skip
-    for p in d["points"]:
-        loss = p.get("train_loss")
-        cells = " / ".join(_pct(p["metrics"][m][col]) for m in metrics)
-        lines.append(f"| {p['step']:,} | {cells} | {'' if loss is None else f'{loss:.2f}'} |")
-    for name, b in d["baselines"].items():
-        cells = " / ".join(_pct(b["metrics"][m][col]) for m in metrics)
-        lines.append(f"| {name} | {cells} | |")
-    return "\n".join(lines)
-
-
-def curve_det_sv() -> str:
-    return _sv_curve("curve_det_sv.json", ("mAP@0.25", "mAP@0.5"))
-
-
-def curve_semseg_sv() -> str:
-    return _sv_curve("curve_semseg_sv.json", ("mIoU",))
-
-
 def previous_detection_sv1500() -> str:
     return _online_table("previous/online_detection_sv1500.json", None, "mAP@0.25", "mAP@0.5")
 
 
 def previous_semseg_sv2000() -> str:
     return _online_table("previous/online_semseg_sv2000.json", None, "mIoU", "mAcc")
-
-
-def curve_semseg_sv3k() -> str:
-    return _sv_curve("curve_semseg_sv3k.json", ("mIoU",))
 
 
 def oracle_detection() -> str:
@@ -420,26 +387,6 @@ def val12_detection() -> str:
     return _online_table("previous/val12_detection.json", None, "mAP@0.25", "mAP@0.5")
 
 
-def _curve(path: str, metric: str) -> str:
-    d = _load(path)
-    cols = d["protocol"]["columns"]
-    lines = [
-        "| model | stage-2 steps | " + " | ".join(f"{metric} {c}" for c in cols) + " |",
-        "|---|---|" + "---|" * len(cols),
-    ]
-    for name, b in d["baselines"].items():
-        lines.append(f"| {name} | | " + " | ".join(_pct(b["metrics"][metric][c]) for c in cols)
-                     + " |")  # fmt: skip
-    run = Path(d["protocol"]["run"]).name
-    for p in d["points"]:
-        lines.append(
-            f"| `{run}` | {p['step']} | "
-            + " | ".join(_pct(p["metrics"][metric][c]) for c in cols)
-            + " |"
-        )
-    return "\n".join(lines)
-
-
 PAPER = ROOT / "benchmarks" / "facts" / "paper_table3.json"
 TASK_TABLE = {"semseg": ("online_semseg.json", "mIoU"),
               "detection": ("online_detection.json", "mAP@0.25"),
@@ -508,6 +455,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "previous_detection_sv1500": previous_detection_sv1500,
     "previous_semseg_sv2000": previous_semseg_sv2000,
     "curve_semseg_sv3k": curve_semseg_sv3k,
+    "sensor_shift": sensor_shift,
+    "sensor_profiles": sensor_profiles,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,
     "lookalike_semseg": lookalike_semseg,

@@ -1,0 +1,121 @@
+"""Renderers of the training pages' blocks (learning curves, the sensor shift); registered in
+``render_readme.py``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from render_common import RESULTS, load, pct
+
+
+def curve_detection() -> str:
+    return _curve("curve_detection.json", "mAP@0.25")
+
+
+def curve_semseg() -> str:
+    return _curve("curve_semseg.json", "mIoU")
+
+
+def _sv_curve(path: str, metrics: tuple[str, ...]) -> str:
+    """A single-view / offline learning curve: one row per scored step, the first column's
+    metrics and the mean training loss since the previous point, then the references."""
+    d = load(path)
+    col = d["protocol"]["columns"][0]
+    head = " / ".join(metrics)
+    lines = [f"| training steps | {head} (%), `{col}` | training loss (mean since the previous "
+             "point) |", "|---:|---:|---:|"]  # fmt: skip
+    for p in d["points"]:
+        loss = p.get("train_loss")
+        cells = " / ".join(pct(p["metrics"][m][col]) for m in metrics)
+        lines.append(f"| {p['step']:,} | {cells} | {'' if loss is None else f'{loss:.2f}'} |")
+    for name, b in d["baselines"].items():
+        cells = " / ".join(pct(b["metrics"][m][col]) for m in metrics)
+        lines.append(f"| {name} | {cells} | |")
+    return "\n".join(lines)
+
+
+def curve_det_sv() -> str:
+    return _sv_curve("curve_det_sv.json", ("mAP@0.25", "mAP@0.5"))
+
+
+def curve_semseg_sv() -> str:
+    return _sv_curve("curve_semseg_sv.json", ("mIoU",))
+
+
+def curve_semseg_sv3k() -> str:
+    return _sv_curve("curve_semseg_sv3k.json", ("mIoU",))
+
+
+def _curve(path: str, metric: str) -> str:
+    d = load(path)
+    cols = d["protocol"]["columns"]
+    lines = [
+        "| model | stage-2 steps | " + " | ".join(f"{metric} {c}" for c in cols) + " |",
+        "|---|---|" + "---|" * len(cols),
+    ]
+    for name, b in d["baselines"].items():
+        lines.append(f"| {name} | | " + " | ".join(pct(b["metrics"][metric][c]) for c in cols)
+                     + " |")  # fmt: skip
+    run = Path(d["protocol"]["run"]).name
+    for p in d["points"]:
+        lines.append(
+            f"| `{run}` | {p['step']} | "
+            + " | ".join(pct(p["metrics"][metric][c]) for c in cols)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def _by_run(path: str, metric: str, column: str = "1 seq") -> dict[tuple[str, str], tuple]:
+    """(run, kind) -> (row name, metric on ``column``) of a saved benchmark."""
+    d = load(path)
+    return {(m["run"], m["kind"]): (m["name"], d["results"][m["name"]][column][metric])
+            for m in d["methods"]}  # fmt: skip
+
+
+SENSOR_TABLES = (
+    ("semantics", "mIoU", ("online_semseg.json", "sensor_finetune_semseg_kinect.json"),
+     ("sensor_stereo_semseg.json", "sensor_finetune_semseg_stereo.json")),
+    ("detection", "mAP@0.25", ("online_detection.json",), ("sensor_stereo_detection.json",)),
+)  # fmt: skip
+
+
+def sensor_shift() -> str:
+    """Whole-stream scores of the same models on the validation streams as the default
+    (``kinect``) sensor records them and as the ``stereo`` profile does; rows present in
+    both."""
+    lines = ["| task | model | `synth_val12` (kinect) | `synth_val12_stereo` | change |",
+             "|---|---|---:|---:|---:|"]  # fmt: skip
+    for task, metric, kinect_files, stereo_files in SENSOR_TABLES:
+        kinect, stereo = {}, {}
+        for f in kinect_files:
+            if (RESULTS / f).is_file():
+                kinect.update(_by_run(f, metric))
+        for f in stereo_files:
+            if (RESULTS / f).is_file():
+                stereo.update(_by_run(f, metric))
+        for key, (name, value) in stereo.items():
+            if key not in kinect:
+                continue
+            a = kinect[key][1]
+            lines.append(f"| {task} ({metric}) | {name} | {pct(a)} | {pct(value)} | "
+                         f"{100 * (value - a):+.1f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def sensor_profiles() -> str:
+    """Missing depth and depth error by distance of each SynthRooms sensor profile."""
+    d = load("sensor_profiles.json")
+    bins = list(next(iter(d["results"].values()))["rms_error_mm"])
+    lines = ["| profile | pixels without depth | " + " | ".join(f"RMS error {b}" for b in bins)
+             + " |", "|---|---:|" + "---:|" * len(bins)]  # fmt: skip
+    for name, r in d["results"].items():
+        cells = " | ".join("-" if v is None else f"{v:.1f} mm" for v in r["rms_error_mm"].values())
+        lines.append(f"| `{name}` | {100 * r['missing_depth']:.1f} % | {cells} |")
+    sc = d["scene"]
+    lines.append("")
+    lines.append(f"(scene {sc['index']} of seed {sc['seed']}, frames "
+                 f"{sc['frames_scored'][0]}-{sc['frames_scored'][-1]} every "
+                 f"{sc['frames_scored'][1] - sc['frames_scored'][0]}; "
+                 f"`benchmarks/results/sensor_profiles.json`, commit {d['commit']})")  # fmt: skip
+    return "\n".join(lines)
