@@ -26,8 +26,10 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
 from render_training import (  # noqa: E402
+    curve_det_stage2_sv6000,
     curve_det_sv,
     curve_detection,
+    curve_inst_sv,
     curve_semseg,
     curve_semseg_sv,
     curve_semseg_sv3k,
@@ -456,6 +458,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "previous_semseg_sv2000": previous_semseg_sv2000,
     "curve_semseg_sv3k": curve_semseg_sv3k,
     "sensor_shift": sensor_shift,
+    "curve_inst_sv": curve_inst_sv,
+    "curve_det_stage2_sv6000": curve_det_stage2_sv6000,
     "sensor_profiles": sensor_profiles,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,

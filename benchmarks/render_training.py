@@ -119,3 +119,11 @@ def sensor_profiles() -> str:
                  f"{sc['frames_scored'][1] - sc['frames_scored'][0]}; "
                  f"`benchmarks/results/sensor_profiles.json`, commit {d['commit']})")  # fmt: skip
     return "\n".join(lines)
+
+
+def curve_inst_sv() -> str:
+    return _sv_curve("curve_inst_sv.json", ("AP@0.25", "AP@0.5"))
+
+
+def curve_det_stage2_sv6000() -> str:
+    return _curve("curve_det_stage2_sv6000.json", "mAP@0.25")
