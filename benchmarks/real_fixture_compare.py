@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -28,7 +27,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from online3d.data.classes import SCANNET20  # noqa: E402
 from online3d.data.readers import open_sequence  # noqa: E402
 from online3d.demo import run_perception  # noqa: E402
-from online3d.eval.provenance import sha256_file  # noqa: E402
+from online3d.eval.provenance import git_info, sha256_file  # noqa: E402
 from online3d.perceiver import OnlinePerceiver  # noqa: E402
 from online3d.train.checkpoint import WEIGHTS_NAME  # noqa: E402
 
@@ -63,8 +62,6 @@ def main() -> int:
     for f in ("stream.rrd", "summary.json"):
         (tmp / f).unlink(missing_ok=True)
     tmp.rmdir()
-    commit = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], capture_output=True,
-                            text=True, cwd=ROOT).stdout.strip()  # fmt: skip
     record = {
         "what": "class shares of the fused scene's voxels per model on an unlabelled stream",
         "input": str(Path(args.input).relative_to(ROOT))
@@ -82,7 +79,7 @@ def main() -> int:
             for name, run in specs
         },
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "commit": commit,
+        "git": git_info(ROOT),
     }
     args.out.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
     for name, m in record["models"].items():

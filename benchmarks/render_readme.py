@@ -43,8 +43,6 @@ BLOCK = re.compile(
 )
 
 
-_load, _pct = load, pct
-
 
 def _rows(new: str, legacy: str | None) -> list[tuple[str, dict[str, Any], dict[str, Any], bool]]:
     """(name, method entry, results by column, is_legacy) of a benchmark's new + legacy rows."""
@@ -52,7 +50,7 @@ def _rows(new: str, legacy: str | None) -> list[tuple[str, dict[str, Any], dict[
     for path, is_legacy in ((new, False), (legacy, True)):
         if path is None or not (RESULTS / path).is_file():
             continue
-        d = _load(path)
+        d = load(path)
         for m in d["methods"]:
             out.append((m["name"], m, d["results"][m["name"]], is_legacy))
     return out
@@ -66,7 +64,7 @@ def _online_table(new: str, legacy: str | None, a: str, b: str) -> str:
     lines = ["```", head, "-" * len(head)]
     for name, _m, res, leg in rows:
         label = name + (LEGACY_MARK if leg else "")
-        cells = "".join(f"{_pct(res[c][a]) + ' / ' + _pct(res[c][b]):>14}" for c in cols)
+        cells = "".join(f"{pct(res[c][a]) + ' / ' + pct(res[c][b]):>14}" for c in cols)
         lines.append(label.ljust(width) + cells)
     mark = "; † measured in an earlier session: config kept, weights not" if legacy else ""
     lines.append(f"({a} / {b}, %{mark})")
@@ -101,7 +99,7 @@ def previous_instance() -> str:
 
 
 def _sv(path: str) -> tuple[str, dict[str, Any]]:
-    d = _load(path)
+    d = load(path)
     m = next(m for m in d["methods"] if m["kind"] == "sv")
     return m["name"], d["results"][m["name"]]["1 seq"]
 
@@ -111,26 +109,26 @@ def sv_semseg() -> str:
     lines = [f"{name}, whole streams (`online_semseg.json`, column `1 seq`):", "",
              "| class | IoU | Acc |", "|---|---:|---:|"]  # fmt: skip
     for c, iou in r["IoU"].items():
-        lines.append(f"| {c} | {_pct(iou)} | {_pct(r['Acc'].get(c))} |")
-    lines.append(f"| **mean** | **{_pct(r['mIoU'])}** | **{_pct(r['mAcc'])}** |")
+        lines.append(f"| {c} | {pct(iou)} | {pct(r['Acc'].get(c))} |")
+    lines.append(f"| **mean** | **{pct(r['mIoU'])}** | **{pct(r['mAcc'])}** |")
     return "\n".join(lines)
 
 
 def sv_detection() -> str:
-    d = _load("online_detection.json")
+    d = load("online_detection.json")
     name, r = _sv("online_detection.json")
     classes = d["classes"]
     lines = [f"{name}, whole streams (`online_detection.json`, column `1 seq`):", "",
              "| | " + " | ".join(classes) + " | **mAP** |",
              "|---|" + "---:|" * (len(classes) + 1)]  # fmt: skip
     for t in ("0.25", "0.5"):
-        ap = " | ".join(_pct(x) for x in r[f"AP@{t}"])
-        lines.append(f"| AP@{t} | {ap} | **{_pct(r[f'mAP@{t}'])}** |")
+        ap = " | ".join(pct(x) for x in r[f"AP@{t}"])
+        lines.append(f"| AP@{t} | {ap} | **{pct(r[f'mAP@{t}'])}** |")
     return "\n".join(lines)
 
 
 def memory(path: str = "bench_memory.json") -> str:
-    d = _load(path)
+    d = load(path)
     lines = ["| frames | step (median) | p90 | / frame " + str(d["latency"][0]["frame"]) +
              " | memory voxels per level | fused scene voxels | RSS |",
              "|---:|---:|---:|---:|---|---:|---:|"]  # fmt: skip
@@ -157,7 +155,7 @@ def online_instance() -> str:
 
 
 def latency_instance() -> str:
-    d = _load("bench_latency_instance.json")
+    d = load("bench_latency_instance.json")
     lines = ["| keyframes seen | online step | TD3D-SV step | online / SV "
              "| instances (online / SV) | seg-feats memory voxels |",
              "|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
@@ -171,7 +169,7 @@ def latency_instance() -> str:
 
 
 def _latency(path: str) -> str:
-    d = _load(path)
+    d = load(path)
     sv = ", ".join(f"{r['what']}: {r['ms']:.0f} ms" for r in d["sv_steps"])
     lines = [f"`{path}` ({sv}):", "",
              "| keyframes seen | online step | SV step | offline re-processing | online / SV "
@@ -197,7 +195,7 @@ def latency_detection_shipped() -> str:
 
 
 def fuzz() -> str:
-    d = _load("bench_fuzz.json")
+    d = load("bench_fuzz.json")
     cols = ("n", "skipped", "crashes", "state_changes", "wrongly_accepted", "wrongly_skipped")
     lines = ["| kind | expected | events | skipped | crashes | state changes | corrupt accepted "
              "| valid skipped |", "|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
@@ -218,7 +216,7 @@ def fuzz() -> str:
 
 
 def setup_demo() -> str:
-    d = _load("setup_demo.json")
+    d = load("setup_demo.json")
     demo = d["demo"]
     on, sv = demo["methods"]["online"], demo["methods"]["single-view"]
     sc = demo["scene"]
@@ -228,15 +226,15 @@ def setup_demo() -> str:
         f"tasks, online and single-view) {d['demo_seconds']:.0f} s "
         f"(`benchmarks/bench_setup.py` -> `benchmarks/results/setup_demo.json`; pip's cache "
         f"was warm). The demo's scene is one {sc['room_type']} with {sc['objects']} objects; on "
-        f"it the online models score mIoU {_pct(on['miou'])} (single-view "
-        f"{_pct(sv['miou'])}), mAP@0.25 {_pct(on['map25'])} ({_pct(sv['map25'])}) and mAP@0.5 "
-        f"{_pct(on['map50'])} ({_pct(sv['map50'])}), median step {on['median_latency_ms']:.0f} "
+        f"it the online models score mIoU {pct(on['miou'])} (single-view "
+        f"{pct(sv['miou'])}), mAP@0.25 {pct(on['map25'])} ({pct(sv['map25'])}) and mAP@0.5 "
+        f"{pct(on['map50'])} ({pct(sv['map50'])}), median step {on['median_latency_ms']:.0f} "
         f"ms ({sv['median_latency_ms']:.0f} ms) with both tasks."
         + _setup_instances(demo["methods"])
         + (f" Its recording `out/demo/stream.rrd` is {d['rrd_bytes'] / 2**20:.1f} MiB."
            if "rrd_bytes" in d else "")
         + f" A single scene says little: the comparison to trust is the "
-        f"{len(_load('online_semseg.json')['scenes'])}-stream benchmark below."
+        f"{len(load('online_semseg.json')['scenes'])}-stream benchmark below."
     )
 
 
@@ -247,12 +245,12 @@ def _setup_instances(methods: dict) -> str:
         return ""
     return (
         f" It also streams the instance models (4 models in all): instance AP@0.25 "
-        f"{_pct(on['ap25'])} online, {_pct(sv['ap25'])} TD3D-SV."
+        f"{pct(on['ap25'])} online, {pct(sv['ap25'])} TD3D-SV."
     )
 
 
 def synth() -> str:
-    d = _load("bench_synth.json")
+    d = load("bench_synth.json")
     return (
         f"`benchmarks/bench_synth.py` ({d['frames']} frames at {d['width']}x{d['height']}, all "
         f"files written, one {d['room_type']}): **{d['seconds']:.1f} s on this 2-core machine** "
@@ -265,7 +263,7 @@ def memory_scene_cap() -> str:
 
 
 def stage2_speed() -> str:
-    d = _load("bench_stage2.json")
+    d = load("bench_stage2.json")
     cfgs = [json.loads((ROOT / r["config"]).read_text()) for r in d["rows"]]
     batches = "/".join(sorted({str(c["train"]["batch_size"]) for c in cfgs}))
     lengths = "/".join(sorted({str(c["data"]["clip_length"]) for c in cfgs}))
@@ -291,7 +289,7 @@ def stage2_speed() -> str:
 
 
 def valset() -> str:
-    d = _load("valset_context.json")
+    d = load("valset_context.json")
     t = d["thresholds"]
     cols = ", ".join(f"{k} {v['sequences']}" for k, v in d["splits"].items())
     return (
@@ -299,9 +297,9 @@ def valset() -> str:
         f"{d['objects']} objects, {min(d['keyframes'])}-{max(d['keyframes'])} keyframes per "
         f"stream. Objects whose surface (5 cm voxels of the scene's ground truth) is covered to "
         f"at least 50 / 70 / 90 %: in the best single frame "
-        f"{_pct(t['0.5']['single_frame'])} / {_pct(t['0.7']['single_frame'])} / "
-        f"{_pct(t['0.9']['single_frame'])} %, over the whole stream "
-        f"{_pct(t['0.5']['stream'])} / {_pct(t['0.7']['stream'])} / {_pct(t['0.9']['stream'])} "
+        f"{pct(t['0.5']['single_frame'])} / {pct(t['0.7']['single_frame'])} / "
+        f"{pct(t['0.9']['single_frame'])} %, over the whole stream "
+        f"{pct(t['0.5']['stream'])} / {pct(t['0.7']['stream'])} / {pct(t['0.9']['stream'])} "
         f"% (mean coverage {d['mean_single_frame']:.2f} vs {d['mean_stream']:.2f}). Sequences "
         f"per benchmark column: {cols} (`benchmarks/bench_valset.py` -> "
         f"`benchmarks/results/valset_context.json`)."
@@ -318,14 +316,14 @@ def previous_semseg_sv2000() -> str:
 
 def oracle_detection() -> str:
     """The ground-truth oracle rows of the detection benchmark."""
-    d = _load("oracle_detection.json")
+    d = load("oracle_detection.json")
     cols = d["columns"]
     lines = [
         "| oracle | " + " | ".join(cols) + " |",
         "|---|" + "---:|" * len(cols),
     ]
     for name, res in d["results"].items():
-        cells = " | ".join(f"{_pct(res[c]['mAP@0.25'])} / {_pct(res[c]['mAP@0.5'])}" for c in cols)
+        cells = " | ".join(f"{pct(res[c]['mAP@0.25'])} / {pct(res[c]['mAP@0.5'])}" for c in cols)
         lines.append(f"| {name} | {cells} |")
     lines += ["", "(mAP@0.25 / mAP@0.5, %; `benchmarks/results/oracle_detection.json`)"]
     return "\n".join(lines)
@@ -333,7 +331,7 @@ def oracle_detection() -> str:
 
 def _budget(path: str, a: str, b: str) -> str:
     """Rows of one stage-2 budget (seeds, recipes, ablations), a row per method with its run."""
-    d = _load(path)
+    d = load(path)
     cols = d["columns"]
     lines = [
         "| row | run | " + " | ".join(f"{a} / {b} {c}" for c in cols) + " |",
@@ -342,7 +340,7 @@ def _budget(path: str, a: str, b: str) -> str:
     for m in d["methods"]:
         res = d["results"][m["name"]]
         cfg = Path(m["run"]).name
-        cells = " | ".join(f"{_pct(res[c][a])} / {_pct(res[c][b])}" for c in cols)
+        cells = " | ".join(f"{pct(res[c][a])} / {pct(res[c][b])}" for c in cols)
         lines.append(f"| {m['name']} | `{cfg}` | {cells} |")
     return "\n".join(lines)
 
@@ -364,17 +362,17 @@ LOOKALIKE_CLASSES = (
 def lookalike_semseg() -> str:
     """Look-alike rows (their own models and data) beside the normal-data rows, whole streams:
     mIoU / mAcc and the IoU of the classes of the three look-alike groups."""
-    la = _load("lookalike_semseg.json")
+    la = load("lookalike_semseg.json")
     rows = [("look-alike", n, r["1 seq"]) for n, r in la["results"].items()]
-    normal = _load(PREVIOUS.format("semseg"))["results"]
+    normal = load(PREVIOUS.format("semseg"))["results"]
     rows += [("normal", n, r["1 seq"]) for n, r in normal.items()]
-    legacy = _load("legacy/online_semseg_stop8.json")["results"]
+    legacy = load("legacy/online_semseg_stop8.json")["results"]
     rows += [("normal", n + LEGACY_MARK, r["1 seq"]) for n, r in legacy.items() if "offline" in n]
     head = ["data", "row", "mIoU / mAcc", *LOOKALIKE_CLASSES]
     lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
     for data, name, res in rows:
-        cells = [_pct(res["IoU"][c]) for c in LOOKALIKE_CLASSES]
-        lines.append(f"| {data} | {name} | {_pct(res['mIoU'])} / {_pct(res['mAcc'])} | "
+        cells = [pct(res["IoU"][c]) for c in LOOKALIKE_CLASSES]
+        lines.append(f"| {data} | {name} | {pct(res['mIoU'])} / {pct(res['mAcc'])} | "
                      + " | ".join(cells) + " |")  # fmt: skip
     lines += ["", f"(whole streams of the {len(la['scenes'])} validation scenes, %; the class "
               "columns are IoU; † an earlier session's run)"]  # fmt: skip
@@ -409,7 +407,7 @@ def main_rows(d: dict[str, Any]) -> dict[str, str]:
 
 def _summary(task: str) -> str:
     path, metric = TASK_TABLE[task]
-    d = _load(path)
+    d = load(path)
     paper = json.loads(PAPER.read_text())[task]
     cols = d["columns"]
     rows = main_rows(d)
@@ -418,7 +416,7 @@ def _summary(task: str) -> str:
     for kind in ("sv", "online", "offline"):
         if kind in rows:
             r = d["results"][rows[kind]]
-            lines.append(f"| {rows[kind]} | " + " | ".join(_pct(r[c][metric]) for c in cols) + " |")
+            lines.append(f"| {rows[kind]} | " + " | ".join(pct(r[c][metric]) for c in cols) + " |")
     if "sv" in rows and "online" in rows:
         on, sv = d["results"][rows["online"]], d["results"][rows["sv"]]
         gain = [100 * (on[c][metric] - sv[c][metric]) for c in cols]

@@ -112,12 +112,12 @@ def sensor_profiles() -> str:
     for name, r in d["results"].items():
         cells = " | ".join("-" if v is None else f"{v:.1f} mm" for v in r["rms_error_mm"].values())
         lines.append(f"| `{name}` | {100 * r['missing_depth']:.1f} % | {cells} |")
-    sc = d["scene"]
+    sc, commit = d["scene"], d["git"]["commit"][:10]
     lines.append("")
     lines.append(f"(scene {sc['index']} of seed {sc['seed']}, frames "
                  f"{sc['frames_scored'][0]}-{sc['frames_scored'][-1]} every "
                  f"{sc['frames_scored'][1] - sc['frames_scored'][0]}; "
-                 f"`benchmarks/results/sensor_profiles.json`, commit {d['commit']})")  # fmt: skip
+                 f"`benchmarks/results/sensor_profiles.json`, commit {commit})")  # fmt: skip
     return "\n".join(lines)
 
 

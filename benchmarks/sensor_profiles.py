@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -21,20 +20,15 @@ from PIL import Image, ImageDraw
 from online3d.data.synth.generate import SynthConfig, SynthScene
 from online3d.data.synth.preview import colorize_depth
 from online3d.data.synth.sensor import SENSOR_PROFILES
+from online3d.eval.provenance import git_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BINS = ((0.5, 1.5), (1.5, 2.5), (2.5, 3.5), (3.5, 4.5))
 
 
-def _commit() -> str:
-    r = subprocess.run(["git", "rev-parse", "--short=10", "HEAD"], capture_output=True,
-                       text=True, cwd=Path(__file__).resolve().parent)  # fmt: skip
-    return r.stdout.strip() or "unknown"
-
-
 def profile_stats(scene: SynthScene, frames: list[int]) -> dict[str, object]:
-    """Share of hit pixels without depth, and RMS / largest step of the depth error per
-    distance bin (metres), over ``frames``."""
+    """Share of hit pixels without depth, and the RMS depth error (mm) per distance bin
+    (metres), over ``frames``."""
     missing, errs, zs = [], [], []
     for f in frames:
         v = scene.render(f)
@@ -88,7 +82,7 @@ def main() -> int:
         "profiles": {k: dict(SENSOR_PROFILES[k]) for k in SENSOR_PROFILES},
         "results": stats,
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "commit": _commit(),
+        "git": git_info(Path(__file__).resolve().parent),
     }
     args.out.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote {args.out.with_suffix('.png')} and .json")

@@ -131,6 +131,22 @@ def test_profiles_change_only_the_sensor():
             assert np.mean(b.depth == 0) > np.mean(a.depth == 0)  # shadows and holes
 
 
+def test_kinect_measurement_ignores_the_profile_generator():
+    """The default profile adds nothing to the model and never draws from the profile's
+    generator, so its streams are those written before profiles existed."""
+    kinect = SMALL.sensor("kinect")
+    assert kinect == SensorModel(rgb_noise=SMALL.rgb_noise, pose_jitter=SMALL.pose_jitter)
+    rng = np.random.default_rng(0)
+    z = rng.uniform(0.2, 6.0, size=(40, 60)).astype(np.float32)
+    z[:, 30:] = 1.0  # a depth step, so a shadow would show if one were cast
+    cos, drop = np.ones_like(z), np.zeros_like(z)
+    plain = measure_depth(z, cos, drop, np.random.default_rng(1), kinect)
+    other = np.random.default_rng(9)
+    with_profile_rng = measure_depth(z, cos, drop, np.random.default_rng(1), kinect, 290.0, other)
+    assert np.array_equal(plain, with_profile_rng)
+    assert other.random() == np.random.default_rng(9).random()  # nothing drawn from it
+
+
 def test_mixed_draws_a_profile_per_scene_and_the_manifest_says_which():
     cfg = dataclasses.replace(SMALL, sensor_profile="mixed")
     picks = [SynthScene.sample(4, i, cfg).sensor_profile for i in range(12)]

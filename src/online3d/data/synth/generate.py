@@ -64,7 +64,7 @@ class SynthConfig:
             refrigerators and doors / windows / pictures are built by one grammar per
             group, so their class is told only by extent, placement and context
             (:mod:`online3d.data.synth.lookalike`); the layout is the same as without.
-        sensor: the depth / colour sensor profile
+        sensor_profile: the depth / colour sensor profile
             (:data:`~online3d.data.synth.sensor.SENSOR_PROFILES`: ``kinect``, the model
             every data set so far used; ``structured-light``; ``stereo``), or ``mixed``:
             each scene draws one of the three from its seed and index. Layout, trajectory

@@ -158,7 +158,7 @@ def occlusion_shadow(depth: np.ndarray, fx: float, baseline: float) -> np.ndarra
     fb = fx * baseline
     if fb <= 0:
         return np.zeros(z.shape, dtype=bool)
-    reach = int(np.ceil(fb * max(float(w.max()) - float(w[w > 0].min(initial=0.0)), 0.0)))
+    reach = int(np.ceil(fb * float(w.max())))  # no inverse-depth gap exceeds max(w)
     out = np.zeros(z.shape, dtype=bool)
     for s in range(1, min(reach, z.shape[1] - 1) + 1):
         out[:, :-s] |= w[:, s:] - w[:, :-s] >= s / fb
