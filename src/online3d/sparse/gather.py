@@ -44,10 +44,20 @@ def submanifold_at(
         (N, C_out), equal to the layer's output over all input sites read at ``out_coords``
         where those are input sites.
     """
-    c_out, k = weight.shape[0], weight.shape[1]
+    k = weight.shape[1]
     offsets = kernel_offsets(k, dilation, device=out_coords.device)
     rows = index.neighbours(out_coords, offsets)  # (N, K), Q where absent
     padded = torch.cat([features, features.new_zeros((1, features.shape[1]))])
-    w = weight.reshape(c_out, len(offsets), -1).to(features.dtype)  # (C_out, K, C_in)
-    w = w.permute(1, 2, 0).reshape(-1, c_out)  # (K * C_in, C_out)
-    return padded.index_select(0, rows.reshape(-1)).view(len(rows), -1) @ w
+    return padded.index_select(0, rows.reshape(-1)).view(len(rows), -1) @ gemm_weight(
+        weight, features.dtype
+    )
+
+
+def gemm_weight(weight: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A submanifold layer's weight (C_out, k, k, k, C_in), spconv layout, as the
+    (K * C_in, C_out) matrix that multiplies a row gather ``(N, K * C_in)`` of its inputs
+    (kernel offset k's block of rows is ``W[k]^T``, :func:`kernel_offsets` order); a copy."""
+    c_out = weight.shape[0]
+    w = weight.reshape(c_out, -1, weight.shape[-1])  # (C_out, K, C_in)
+    w = w.permute(1, 2, 0).reshape(-1, c_out)
+    return w if dtype is None else w.to(dtype)

@@ -17,6 +17,7 @@ the point memory) costs what the region holds, not the whole set.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import torch
@@ -137,11 +138,21 @@ def kernel_offsets(
     kernel_size: int | tuple[int, int, int], dilation: int | tuple[int, int, int], device=None
 ) -> torch.Tensor:
     """(K, 4) int64 ``(0, dx, dy, dz)`` offsets of an odd kernel, in spconv's weight order
-    (``k = (i * ky + j) * kz + l``, offset ``((i, j, l) - centre) * dilation``)."""
+    (``k = (i * ky + j) * kz + l``, offset ``((i, j, l) - centre) * dilation``).
+
+    The tensor is built once per kernel, dilation and device and shared by every caller
+    (every layer asks for it on every frame): read it, never write into it.
+    """
     ks = (kernel_size,) * 3 if isinstance(kernel_size, int) else tuple(kernel_size)
     ds = (dilation,) * 3 if isinstance(dilation, int) else tuple(dilation)
     if any(k % 2 == 0 for k in ks):
         raise ValueError(f"kernel_offsets: submanifold kernels must be odd, got {ks}")
+    where = "cpu" if device is None else str(torch.device(device))
+    return _offsets(tuple(int(k) for k in ks), tuple(int(d) for d in ds), where)
+
+
+@functools.lru_cache(maxsize=256)
+def _offsets(ks: tuple[int, ...], ds: tuple[int, ...], device: str) -> torch.Tensor:
     rows = [[0, *((o - k // 2) * d for o, k, d in zip(idx, ks, ds, strict=True))]
             for idx in itertools.product(*(range(k) for k in ks))]  # fmt: skip
     return torch.tensor(rows, dtype=torch.int64, device=device)

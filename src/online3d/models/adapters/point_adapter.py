@@ -8,6 +8,8 @@ zero-initialised (BN scale and shift), so an inserted, untrained adapter is the 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -15,8 +17,8 @@ from online3d.models.adapters.memory import MERGE_RULES, PointMemory
 from online3d.models.norm import RowBatchNorm1d
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
-from online3d.sparse.gather import reach_region, submanifold_at
-from online3d.sparse.kernel_map import SiteIndex
+from online3d.sparse.gather import gemm_weight, reach_region
+from online3d.sparse.kernel_map import SiteIndex, kernel_offsets
 
 
 class MemoryAggregation(nn.Module):
@@ -34,6 +36,7 @@ class MemoryAggregation(nn.Module):
         self.wide_bn = RowBatchNorm1d(c)
         self.merge = nn.Linear(3 * c, c, bias=False)
         self.merge_bn = RowBatchNorm1d(c)
+        self._folded: tuple[tuple, FoldedAggregation] | None = None
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -54,6 +57,10 @@ class MemoryAggregation(nn.Module):
         ``features`` (Q, C), read at ``sites`` (N, 4) only; in eval mode (batch norm on its
         running statistics) it equals ``forward`` at those sites, at a cost that follows N,
         not Q.
+
+        Each batch norm is folded into the layer before it (:meth:`folded`), both branches
+        read one (N, 2K) kernel map and one row gather, and the global context enters the
+        merge as one (B, C) product instead of an (N, C) column block.
         """
         if self.training:
             raise RuntimeError("MemoryAggregation.forward_at is for inference (eval mode)")
@@ -62,16 +69,88 @@ class MemoryAggregation(nn.Module):
         reach = int(max(self.wide.dilation))
         lo, hi = reach_region(sites, reach)
         index = SiteIndex(coords, lo, hi, margin=reach)
-        local, wide = self.local, self.wide
-        a = submanifold_at(local.weight, local.dilation[0], features, index, sites)
-        b = submanifold_at(wide.weight, wide.dilation[0], features, index, sites)
-        a, b = self.local_bn(a).relu(), self.wide_bn(b).relu()
-        pooled = features.new_zeros((batch_size, features.shape[1])).index_add(
-            0, coords[:, 0], features
-        )
-        counts = torch.bincount(coords[:, 0], minlength=batch_size).clamp_(min=1)
-        g = (pooled / counts[:, None].to(pooled.dtype)).index_select(0, sites[:, 0])
-        return self.merge_bn(self.merge(torch.cat([a, b, g], dim=1)))
+        fold = self.folded(features.dtype, features.device)
+        n, c = len(sites), features.shape[1]
+        rows = index.neighbours(sites, fold.offsets)  # (N, 2K): local then wide, Q = absent
+        padded = torch.cat([features, features.new_zeros((1, c))])
+        x = padded.index_select(0, rows.reshape(-1)).view(n, -1)
+        half = x.shape[1] // 2
+        a = torch.addmm(fold.local_bias, x[:, :half], fold.local).relu_()
+        b = torch.addmm(fold.wide_bias, x[:, half:], fold.wide).relu_()
+        if batch_size == 1:
+            mean = features.sum(0, keepdim=True) / max(len(features), 1)
+        else:
+            pooled = features.new_zeros((batch_size, c)).index_add(0, coords[:, 0], features)
+            counts = torch.bincount(coords[:, 0], minlength=batch_size).clamp_(min=1)
+            mean = pooled / counts[:, None].to(pooled.dtype)
+        g = torch.addmm(fold.merge_bias, mean, fold.merge_g)  # (B, C)
+        out = torch.addmm(g if batch_size == 1 else g.index_select(0, sites[:, 0]), a,
+                          fold.merge_a)  # fmt: skip
+        return out.addmm_(b, fold.merge_b)
+
+    def folded(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
+        """The inference weights of :meth:`forward_at` (eval mode): every batch norm folded
+        into the layer before it, in GEMM layout. Built once and rebuilt whenever a weight,
+        batch-norm parameter or running statistic changes (an optimiser step, a loaded state,
+        a move to another device or dtype)."""
+        parts = [self.local.weight, self.wide.weight, self.merge.weight]
+        for bn in (self.local_bn, self.wide_bn, self.merge_bn):
+            parts += [bn.weight, bn.bias, bn.running_mean, bn.running_var]
+        key = (dtype, str(device)) + tuple((t.data_ptr(), t._version) for t in parts)
+        if self._folded is not None and self._folded[0] == key:
+            return self._folded[1]
+        with torch.no_grad():
+            fold = self._fold(dtype, device)
+        self._folded = (key, fold)
+        return fold
+
+    def _fold(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
+        def affine(bn: RowBatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+            scale = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
+            return scale, bn.bias.double() - bn.running_mean.double() * scale
+
+        def conv(layer: SubMConv3d, bn: RowBatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+            scale, shift = affine(bn)
+            w = gemm_weight(layer.weight).double() * scale
+            if layer.bias is not None:
+                shift = shift + layer.bias.double() * scale
+            return w, shift
+
+        local, local_b = conv(self.local, self.local_bn)
+        wide, wide_b = conv(self.wide, self.wide_bn)
+        scale, shift = affine(self.merge_bn)
+        w = self.merge.weight.double().t() * scale  # (3C, C)
+        c = w.shape[1]
+        offsets = torch.cat([
+            kernel_offsets(layer.kernel_size, layer.dilation, device=device)
+            for layer in (self.local, self.wide)
+        ])  # fmt: skip
+        blocks = (local, local_b, wide, wide_b, w[:c], w[c : 2 * c], w[2 * c :], shift)
+        put = [t.to(device=device, dtype=dtype).contiguous() for t in blocks]
+        return FoldedAggregation(offsets, *put)
+
+
+@dataclass(frozen=True)
+class FoldedAggregation:
+    """:class:`MemoryAggregation`'s inference weights with its batch norms folded in.
+
+    Attributes:
+        offsets: (2K, 4) int64 kernel offsets, the local branch's then the wide one's.
+        local, wide: (K * C, C) GEMM weights of the two branches; ``local_bias``,
+            ``wide_bias``: (C,).
+        merge_a, merge_b, merge_g: (C, C) blocks of the merge for the local, wide and global
+            features; ``merge_bias``: (C,).
+    """
+
+    offsets: torch.Tensor
+    local: torch.Tensor
+    local_bias: torch.Tensor
+    wide: torch.Tensor
+    wide_bias: torch.Tensor
+    merge_a: torch.Tensor
+    merge_b: torch.Tensor
+    merge_g: torch.Tensor
+    merge_bias: torch.Tensor
 
 
 class PointMemoryAdapter(nn.Module):
