@@ -93,6 +93,42 @@ def test_to2d_adapter_is_zero_at_init_and_local_when_trained():
     assert nz.tolist() == [[int((v + 0.5) // 4), int((u + 0.5) // 4)]]
 
 
+def test_to2d_dense_inference_equals_the_sparse_layers():
+    """Inference runs the 3D-to-2D adapter's submanifold convolutions as dense masked 3x3
+    convolutions with the batch norms folded in: the same map as the sparse layers (two
+    images, pixels on the borders), and the folded weights follow a changed state."""
+    g = torch.Generator().manual_seed(5)
+    mem = PointMemory(6, max_voxels=10_000)
+    coords = torch.unique(
+        torch.cat([torch.randint(0, 2, (400, 1), generator=g),
+                   torch.randint(-9, 9, (400, 2), generator=g),
+                   torch.randint(5, 30, (400, 1), generator=g)], 1), dim=0)  # fmt: skip
+    mem.merge(coords, torch.randn(len(coords), 6, generator=g), 0)
+    K, T = camera()
+    Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
+    torch.manual_seed(1)
+    ad = MemoryTo2DAdapter(6, 5)
+    for step in range(2):
+        with torch.no_grad():
+            for p in ad.parameters():
+                p.normal_(0, 0.4)
+            for bn in (ad.bn1, ad.bn2):
+                bn.running_mean.normal_(0, 0.5)
+                bn.running_var.uniform_(0.3, 2.0)
+        ad.eval()
+        outs = []
+        for dense in (True, False):
+            ad.dense_eval = dense
+            with torch.no_grad():
+                outs.append(ad(mem, 0.1, Ks, Ts, 4, (12, 16), 2))
+        fast, sparse = outs
+        assert fast.shape == sparse.shape == (2, 5, 12, 16)
+        assert (fast - sparse).abs().max() < 1e-5
+        assert sparse.abs().max() > 0.1 and bool((sparse == 0).any())
+        edge = sparse[:, :, [0, -1]].abs().sum() + sparse[:, :, :, [0, -1]].abs().sum()
+        assert edge > 0  # the borders are exercised
+
+
 def test_point_adapter_zero_init_and_memory_update():
     torch.manual_seed(3)
     ad = PointMemoryAdapter(8, max_voxels=1000).eval()

@@ -26,6 +26,21 @@ class RowBatchNorm1d(nn.BatchNorm1d):
         return super().forward(x)
 
 
+def eval_affine(bn: nn.BatchNorm1d | nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C,) float64 ``scale`` and ``shift`` of a batch norm in eval mode (on its running
+    statistics): ``bn(x) = x * scale + shift`` per channel, for folding it into the layer
+    before it."""
+    scale = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
+    return scale, bn.bias.double() - bn.running_mean.double() * scale
+
+
+def version_key(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
+    """A key that changes whenever one of ``tensors`` is replaced or written in place (an
+    optimiser step, ``load_state_dict``, a move to another device): for caches of weights
+    derived from them."""
+    return tuple((t.data_ptr(), t._version) for t in tensors)
+
+
 class _SyncStats(torch.autograd.Function):
     """Batch statistics over every rank's rows: one all-reduce of (sum, sum of squares, count)
     in the forward pass and one of the two gradient sums in the backward pass, on every rank

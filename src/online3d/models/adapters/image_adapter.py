@@ -15,11 +15,12 @@ current camera, quantised to the image level's stride, max-pooled per pixel, agg
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
-from online3d.models.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d, eval_affine, version_key
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 
@@ -100,6 +101,26 @@ def project_memory(
         None if nothing projects inside, else ``(sites (S, 3) int64 (b, row, col),
         features (S, C))`` with the channel-wise max over voxels landing on one site.
     """
+    grid = _project_grid(memory, voxel_size, K, T_wc, image_stride, size)
+    if grid is None:
+        return None
+    pooled, touched = grid
+    h, w = size
+    sites = torch.nonzero(touched).squeeze(1)
+    uniq = torch.stack([sites // (h * w), (sites // w) % h, sites % w], dim=1)
+    return uniq, pooled.index_select(0, sites)
+
+
+def _project_grid(
+    memory: PointMemory,
+    voxel_size: float,
+    K: torch.Tensor,
+    T_wc: torch.Tensor,
+    image_stride: int,
+    size: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """:func:`project_memory` as a dense grid: ``(pooled (B * h * w, C)``, -inf where nothing
+    lands, ``touched (B * h * w,) bool)`` in (b, row, col) order, or None."""
     if len(memory) == 0:
         return None
     h, w = size
@@ -112,8 +133,8 @@ def project_memory(
     if not bool(ok.any()):
         return None
     feats = memory.features[ok]
-    # one cell per (image, row, col): a dense max-pool over the (small) feature grid, then its
-    # touched cells in (b, row, col) order; no sort of the projected voxels
+    # one cell per (image, row, col): a dense max-pool over the (small) feature grid; no sort
+    # of the projected voxels
     cell = (b[ok] * h + py[ok]) * w + px[ok]
     batch_size = int(K.shape[0])
     c = feats.shape[1]
@@ -122,9 +143,7 @@ def project_memory(
     )
     touched = torch.zeros(batch_size * h * w, dtype=torch.bool, device=cell.device)
     touched[cell] = True
-    sites = torch.nonzero(touched).squeeze(1)
-    uniq = torch.stack([sites // (h * w), (sites // w) % h, sites % w], dim=1)
-    return uniq, grid.index_select(0, sites)
+    return grid, touched
 
 
 class MemoryTo2DAdapter(nn.Module):
@@ -142,11 +161,51 @@ class MemoryTo2DAdapter(nn.Module):
         self.conv2 = SubMConv2d(out_channels, out_channels, 3, indice_key="p2d")
         self.bn2 = RowBatchNorm1d(out_channels)
         self.out_channels = out_channels
+        self.dense_eval = True
+        """True (default): inference runs the two submanifold convolutions as dense 3x3
+        convolutions over the (small) feature grid, batch norms folded in, masked to the
+        projected pixels: the same outputs (within 1e-5) without sparse kernel maps. False:
+        the sparse layers, as in training."""
+        self._folded: tuple[tuple, tuple[torch.Tensor, ...]] | None = None
         self.zero_init()
 
     def zero_init(self) -> None:
         nn.init.zeros_(self.bn2.weight)
         nn.init.zeros_(self.bn2.bias)
+
+    def folded(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+        """``(w1, b1, w2, b2)``: the two layers as dense conv2d weights (C_out, C_in, 3, 3)
+        with their batch norms folded in; rebuilt whenever one of their tensors changes."""
+        parts = [self.conv1.weight, self.conv2.weight]
+        for bn in (self.bn1, self.bn2):
+            parts += [bn.weight, bn.bias, bn.running_mean, bn.running_var]
+        key = (dtype, str(device), version_key(parts))
+        if self._folded is None or self._folded[0] != key:
+            with torch.no_grad():
+                out = []
+                for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2)):
+                    scale, shift = eval_affine(bn)
+                    if conv.bias is not None:
+                        shift = shift + conv.bias.double() * scale
+                    # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
+                    wt = conv.weight.double().permute(0, 3, 1, 2) * scale[:, None, None, None]
+                    out += [wt.to(device=device, dtype=dtype).contiguous(),
+                            shift.to(device=device, dtype=dtype)]  # fmt: skip
+            self._folded = (key, tuple(out))
+        return self._folded[1]
+
+    def _dense_forward(
+        self, grid: tuple[torch.Tensor, torch.Tensor], batch_size: int, size: tuple[int, int]
+    ) -> torch.Tensor:
+        """The inference path of :meth:`forward` over :func:`_project_grid`'s grid."""
+        pooled, touched = grid
+        h, w = size
+        x = torch.where(touched[:, None], pooled, 0.0).view(batch_size, h, w, -1)
+        x = x.permute(0, 3, 1, 2)
+        mask = touched.view(batch_size, 1, h, w).to(x.dtype)
+        w1, b1, w2, b2 = self.folded(x.dtype, x.device)
+        y = F.conv2d(x, w1, b1, padding=1).relu_().mul_(mask)
+        return F.conv2d(y, w2, b2, padding=1).mul_(mask)
 
     def forward(
         self,
@@ -167,6 +226,9 @@ class MemoryTo2DAdapter(nn.Module):
             K: (B, 3, 3) and T_wc: (B, 4, 4) of the current frames.
             image_stride: the image level's stride; size: its (h, w).
         """
+        if self.dense_eval and not self.training and not torch.is_grad_enabled():
+            grid = _project_grid(memory, voxel_size, K, T_wc, image_stride, size)
+            return None if grid is None else self._dense_forward(grid, batch_size, size)
         projected = project_memory(memory, voxel_size, K, T_wc, image_stride, size)
         h, w = size
         if projected is None:

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from online3d.models.adapters.memory import MERGE_RULES, PointMemory
-from online3d.models.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d, eval_affine, version_key
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
 from online3d.sparse.gather import gemm_weight, reach_region
@@ -96,7 +96,7 @@ class MemoryAggregation(nn.Module):
         parts = [self.local.weight, self.wide.weight, self.merge.weight]
         for bn in (self.local_bn, self.wide_bn, self.merge_bn):
             parts += [bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        key = (dtype, str(device)) + tuple((t.data_ptr(), t._version) for t in parts)
+        key = (dtype, str(device), version_key(parts))
         if self._folded is not None and self._folded[0] == key:
             return self._folded[1]
         with torch.no_grad():
@@ -105,12 +105,8 @@ class MemoryAggregation(nn.Module):
         return fold
 
     def _fold(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
-        def affine(bn: RowBatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-            scale = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
-            return scale, bn.bias.double() - bn.running_mean.double() * scale
-
         def conv(layer: SubMConv3d, bn: RowBatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-            scale, shift = affine(bn)
+            scale, shift = eval_affine(bn)
             w = gemm_weight(layer.weight).double() * scale
             if layer.bias is not None:
                 shift = shift + layer.bias.double() * scale
@@ -118,7 +114,7 @@ class MemoryAggregation(nn.Module):
 
         local, local_b = conv(self.local, self.local_bn)
         wide, wide_b = conv(self.wide, self.wide_bn)
-        scale, shift = affine(self.merge_bn)
+        scale, shift = eval_affine(self.merge_bn)
         w = self.merge.weight.double().t() * scale  # (3C, C)
         c = w.shape[1]
         offsets = torch.cat([
