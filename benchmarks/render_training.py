@@ -127,3 +127,7 @@ def curve_inst_sv() -> str:
 
 def curve_det_stage2_sv6000() -> str:
     return _curve("curve_det_stage2_sv6000.json", "mAP@0.25")
+
+
+def curve_semseg_stage2_sv3k() -> str:
+    return _curve("curve_semseg_stage2_sv3k.json", "mIoU")
