@@ -95,15 +95,22 @@ def test_neighbour_query_is_the_enlarged_box_per_batch(scale, seed):
     else:
         cur = random_frame(g, n=6, span=4)[0]
     got = set(mem.neighbours(cur, scale).tolist())
-    expect = set()
-    for b in (0, 1):
-        c = cur[cur[:, 0] == b, 1:].double()
-        lo, hi = c.min(0).values, c.max(0).values + 1
-        centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
-        for i, row in enumerate(mem.coords.tolist()):
-            if row[0] == b and all(abs(row[1 + d] + 0.5 - centre[d]) <= half[d] for d in range(3)):
-                expect.add(i)
-    assert got == expect and len(got) > 0
+
+    def expected(cur: torch.Tensor) -> set:
+        out = set()
+        for b in torch.unique(cur[:, 0]).tolist():
+            c = cur[cur[:, 0] == b, 1:].double()
+            lo, hi = c.min(0).values, c.max(0).values + 1
+            centre, half = (lo + hi) / 2, (hi - lo) / 2 * scale
+            for i, row in enumerate(mem.coords.tolist()):
+                if row[0] == b and all(abs(row[1 + d] + 0.5 - centre[d]) <= half[d]
+                                       for d in range(3)):  # fmt: skip
+                    out.add(i)
+        return out
+
+    assert got == expected(cur) and len(got) > 0
+    one = cur[cur[:, 0] == cur[0, 0]]  # a single stream's frame (the inference path)
+    assert set(mem.neighbours(one, scale).tolist()) == expected(one)
 
 
 def test_state_dict_round_trip_and_reset():

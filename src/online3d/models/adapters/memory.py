@@ -172,10 +172,15 @@ class PointMemory:
         if len(self) == 0 or len(coords) == 0:
             return torch.zeros((0,), dtype=torch.int64, device=self.coords.device)
         coords = coords.to(self.coords.device)
+        xyz = self.coords[:, 1:]
+        batch = coords[:, 0]
+        if bool((batch == batch[0]).all()):  # one stream (inference): no split by batch item
+            lo, hi = box_voxel_bounds(coords[:, 1:], scale)
+            inside = (self.coords[:, 0] == batch[0]) & ((xyz >= lo) & (xyz <= hi)).all(1)
+            return torch.nonzero(inside).squeeze(1)
         inside = torch.zeros(len(self), dtype=torch.bool, device=self.coords.device)
-        for b in torch.unique(coords[:, 0]).tolist():
-            lo, hi = box_voxel_bounds(coords[coords[:, 0] == b, 1:], scale)
-            xyz = self.coords[:, 1:]
+        for b in torch.unique(batch).tolist():
+            lo, hi = box_voxel_bounds(coords[batch == b, 1:], scale)
             inside |= (self.coords[:, 0] == b) & ((xyz >= lo) & (xyz <= hi)).all(1)
         return torch.nonzero(inside).squeeze(1)
 
