@@ -34,8 +34,10 @@ from render_training import (  # noqa: E402
     curve_semseg_stage2_sv3k,
     curve_semseg_sv,
     curve_semseg_sv3k,
+    recipe2_semseg,
     sensor_profiles,
     sensor_shift,
+    trainset_semseg,
 )
 
 LEGACY_MARK = " †"
@@ -460,6 +462,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_inst_sv": curve_inst_sv,
     "curve_det_stage2_sv6000": curve_det_stage2_sv6000,
     "curve_semseg_stage2_sv3k": curve_semseg_stage2_sv3k,
+    "trainset_semseg": trainset_semseg,
+    "recipe2_semseg": recipe2_semseg,
     "sensor_profiles": sensor_profiles,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,

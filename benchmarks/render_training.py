@@ -131,3 +131,27 @@ def curve_det_stage2_sv6000() -> str:
 
 def curve_semseg_stage2_sv3k() -> str:
     return _curve("curve_semseg_stage2_sv3k.json", "mIoU")
+
+
+def _score_table(path: str, a: str, b: str, note: str) -> str:
+    """Rows of a benchmark JSON: ``a / b`` per column, then a provenance line."""
+    d = load(path)
+    cols = d["columns"]
+    lines = ["| row | " + " | ".join(f"{a} / {b}, `{c}`" for c in cols) + " |",
+             "|---|" + "---:|" * len(cols)]  # fmt: skip
+    for name, res in d["results"].items():
+        cells = " | ".join(f"{pct(res[c][a])} / {pct(res[c][b])}" for c in cols)
+        lines.append(f"| {name} | {cells} |")
+    lines += ["", f"({note}; `benchmarks/results/{path}`, %)"]
+    return "\n".join(lines)
+
+
+def trainset_semseg() -> str:
+    d = load("trainset_semseg.json")
+    where = f"the first {len(d['scenes'])} training scenes of `data/synth_train`"
+    return _score_table("trainset_semseg.json", "mIoU", "mAcc", where)
+
+
+def recipe2_semseg() -> str:
+    return _score_table("recipe2_semseg.json", "mIoU", "mAcc",
+                        "whole streams of `data/synth_val12`; MkNet-SV scores 48.4")  # fmt: skip
