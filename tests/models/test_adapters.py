@@ -108,7 +108,7 @@ def test_to2d_dense_inference_equals_the_sparse_layers():
     Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
     torch.manual_seed(1)
     ad = MemoryTo2DAdapter(6, 5)
-    for step in range(2):
+    for _ in range(2):  # twice: the folded weights must follow the new state
         with torch.no_grad():
             for p in ad.parameters():
                 p.normal_(0, 0.4)
