@@ -52,14 +52,20 @@ def camera(z: float = 0.0):
     return K, T
 
 
-def test_project_memory_matches_naive_loop():
-    g = torch.Generator().manual_seed(2)
-    mem = PointMemory(3, max_voxels=10_000)
+def _two_stream_memory(seed: int, channels: int, n: int, span: int) -> PointMemory:
+    """A memory of up to ``n`` random voxels of two streams in front of :func:`camera`."""
+    g = torch.Generator().manual_seed(seed)
+    mem = PointMemory(channels, max_voxels=10_000)
     coords = torch.unique(
-        torch.cat([torch.randint(0, 2, (300, 1), generator=g),
-                   torch.randint(-8, 8, (300, 2), generator=g),
-                   torch.randint(5, 30, (300, 1), generator=g)], 1), dim=0)  # fmt: skip
-    mem.merge(coords, torch.randn(len(coords), 3, generator=g), 0)
+        torch.cat([torch.randint(0, 2, (n, 1), generator=g),
+                   torch.randint(-span, span, (n, 2), generator=g),
+                   torch.randint(5, 30, (n, 1), generator=g)], 1), dim=0)  # fmt: skip
+    mem.merge(coords, torch.randn(len(coords), channels, generator=g), 0)
+    return mem
+
+
+def test_project_memory_matches_naive_loop():
+    mem = _two_stream_memory(seed=2, channels=3, n=300, span=8)
     K, T = camera()
     Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
     sites, feats = project_memory(mem, 0.1, Ks, Ts, 4, (12, 16))
@@ -97,13 +103,7 @@ def test_to2d_dense_inference_equals_the_sparse_layers():
     """Inference runs the 3D-to-2D adapter's submanifold convolutions as dense masked 3x3
     convolutions with the batch norms folded in: the same map as the sparse layers (two
     images, pixels on the borders), and the folded weights follow a changed state."""
-    g = torch.Generator().manual_seed(5)
-    mem = PointMemory(6, max_voxels=10_000)
-    coords = torch.unique(
-        torch.cat([torch.randint(0, 2, (400, 1), generator=g),
-                   torch.randint(-9, 9, (400, 2), generator=g),
-                   torch.randint(5, 30, (400, 1), generator=g)], 1), dim=0)  # fmt: skip
-    mem.merge(coords, torch.randn(len(coords), 6, generator=g), 0)
+    mem = _two_stream_memory(seed=5, channels=6, n=400, span=9)
     K, T = camera()
     Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
     torch.manual_seed(1)
