@@ -127,3 +127,59 @@ def test_state_dict_round_trip_and_reset():
     assert torch.equal(mem.features, other.features)
     mem.reset()
     assert len(mem) == 0
+
+
+@pytest.mark.parametrize("rule", ["max", "replace"])
+def test_inference_shares_the_coordinate_plan_between_memories_of_one_stream(rule):
+    """Two memories fed the same voxels (the segmenter's and the detector's level) share one
+    merge plan in inference: the second reuses the first's coordinates (the same tensors) and
+    neighbour rows, and both end exactly where the uncached path (autograd on) ends, through
+    the dequeue and its hard bound; a memory with another history plans for itself (until the
+    dequeue has made its voxels the same)."""
+    g = torch.Generator().manual_seed(7)
+    first, second, other = (PointMemory(5, max_voxels=150, queue_length=3, merge_rule=rule)
+                            for _ in range(3))  # fmt: skip
+    refs = [PointMemory(5, max_voxels=150, queue_length=3, merge_rule=rule) for _ in range(3)]
+    other.merge(*random_frame(g, n=40, span=5, batch=1), 0)
+    refs[2].merge(other.coords.clone(), other.features.clone(), 0)
+    for t in range(1, 9):
+        coords, f1 = random_frame(g, n=90, span=6, batch=1)
+        f2, f3 = torch.randn(len(coords), 5, generator=g), torch.randn(len(coords), 5, generator=g)
+        with torch.no_grad():
+            rows = [m.merge(coords, f, t) for m, f in zip((first, second, other), (f1, f2, f3),
+                                                            strict=True)]  # fmt: skip
+            nbs = [m.neighbours(coords, 2.5) for m in (first, second, other)]
+        ref_rows = [m.merge(coords, f, t) for m, f in zip(refs, (f1, f2, f3), strict=True)]
+        ref_nbs = [m.neighbours(coords, 2.5) for m in refs]
+        assert second.coords is first.coords and nbs[1] is nbs[0]
+        if t == 1:  # later its extra voxels age out and it joins the others' plan
+            assert other.coords is not first.coords
+        for m, r, rr, nb, rnb, ref in zip((first, second, other), rows, ref_rows, nbs, ref_nbs,
+                                          refs, strict=True):  # fmt: skip
+            assert torch.equal(m.coords, ref.coords) and torch.equal(m.timestamps, ref.timestamps)
+            assert torch.equal(m.features, ref.features)
+            assert torch.equal(r, rr) and torch.equal(nb, rnb)
+    assert len(first) == 150  # the hard bound was reached
+    assert not torch.equal(first.features, second.features)
+
+
+def test_inference_plans_differ_for_the_same_voxels_with_other_timestamps():
+    g = torch.Generator().manual_seed(8)
+    a, fa = random_frame(g, n=80, span=5, batch=1)
+    part = a[: len(a) // 2]
+    rest = a[len(a) // 2 :]
+    frame, ff = random_frame(g, n=60, span=5, batch=1)
+    ends = []
+    for later in (part, rest):  # the same voxels, touched last at different steps
+        with torch.no_grad():
+            m = PointMemory(5, max_voxels=10_000)
+            m.merge(a, fa, 0)
+            m.merge(later, torch.zeros(len(later), 5), 1)
+            m.merge(frame, ff, 2)
+        ref = PointMemory(5, max_voxels=10_000)
+        ref.merge(a, fa, 0)
+        ref.merge(later, torch.zeros(len(later), 5), 1)
+        ref.merge(frame, ff, 2)
+        assert torch.equal(m.timestamps, ref.timestamps) and torch.equal(m.coords, ref.coords)
+        ends.append(m.timestamps)
+    assert not torch.equal(ends[0], ends[1])

@@ -20,6 +20,9 @@ autograd history inside a training clip (gradients flow through the memory).
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -47,6 +50,57 @@ def box_voxel_bounds(coords: torch.Tensor, scale: float) -> tuple[torch.Tensor, 
         torch.ceil(centre - half - 0.5).to(torch.int64),
         torch.floor(centre + half - 0.5).to(torch.int64),
     )
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a is b or (a.shape == b.shape and a.dtype == b.dtype and a.device == b.device
+                      and torch.equal(a, b))  # fmt: skip
+
+
+@dataclass
+class MergePlan:
+    """What merging one frame's voxels does to a memory's coordinates and timestamps (the
+    features aside). It depends only on the memory's voxels and timestamps, the frame's voxels,
+    ``t`` and the bounds, so every memory in that state gets the same plan: the segmenter's
+    and the detector's levels on one stream hold the same voxels.
+
+    Attributes:
+        before: the (coords, timestamps) it was made from.
+        frame: (N, 4) the frame's voxels; t: the frame step; bounds: (max_voxels, queue_length).
+        idx: rows (before the dequeue) of the frame's voxels already in the memory; ``old``:
+            (N,) bool, which those are.
+        keep: (M + new,) bool rows kept by the dequeue, or None (all kept).
+        rows: (N,) rows of the frame's voxels after the merge (-1: dropped at once).
+        coords, timestamps: the memory's after the merge.
+        derived: data derived from ``coords`` and ``frame`` (:meth:`PointMemory.derived`).
+    """
+
+    before: tuple[torch.Tensor, torch.Tensor]
+    frame: torch.Tensor
+    t: int
+    bounds: tuple[int, int]
+    idx: torch.Tensor
+    old: torch.Tensor
+    keep: torch.Tensor | None
+    rows: torch.Tensor
+    coords: torch.Tensor
+    timestamps: torch.Tensor
+    derived: dict[Any, Any] = field(default_factory=dict)
+
+    def fits(self, memory: PointMemory, frame: torch.Tensor, t: int) -> bool:
+        """Whether merging ``frame`` at ``t`` into ``memory`` is this plan."""
+        return (
+            self.t == t
+            and self.bounds == (memory.max_voxels, memory.queue_length)
+            and _same(self.before[0], memory.coords)
+            and _same(self.before[1], memory.timestamps)
+            and _same(self.frame, frame)
+        )
+
+
+_PLANS: deque[MergePlan] = deque(maxlen=8)
+"""The latest inference merge plans (one per level of one stream's models; each holds its
+memory's coordinate tensors, which the memories replace, never write into)."""
 
 
 class PointMemory:
@@ -86,6 +140,7 @@ class PointMemory:
         self.coords = torch.zeros((0, 4), dtype=torch.int64)
         self.features = torch.zeros((0, self.channels))
         self.timestamps = torch.zeros((0,), dtype=torch.int64)
+        self._last_plan: MergePlan | None = None
 
     def __len__(self) -> int:
         return int(self.coords.shape[0])
@@ -107,28 +162,51 @@ class PointMemory:
             self.features = self.features.to(device=dev, dtype=features.dtype)
             self.timestamps = self.timestamps.to(dev)
         coords = coords.to(device=dev, dtype=torch.int64)
+        plan = self._plan(coords, t)
+        merged = self.features
+        if len(plan.idx):
+            if self.merge_rule == "max":
+                updated = torch.maximum(merged.index_select(0, plan.idx), features[plan.old])
+            else:  # "replace": the frame's feature wins
+                updated = features[plan.old]
+            merged = merged.index_copy(0, plan.idx, updated)
+        merged = torch.cat([merged, features[~plan.old]], dim=0)
+        self.features = merged if plan.keep is None else merged[plan.keep]
+        self.coords, self.timestamps = plan.coords, plan.timestamps
+        self._last_plan = plan
+        return plan.rows
+
+    def _plan(self, coords: torch.Tensor, t: int) -> MergePlan:
+        """The coordinate side of :meth:`merge`; in inference (no autograd) a plan made for
+        another memory in the same state (the other model's level on the same stream) is
+        reused instead of recomputed."""
+        shared = not torch.is_grad_enabled()
+        if shared:
+            for plan in _PLANS:
+                if plan.fits(self, coords, t):
+                    return plan
         rows = self._rows_of(coords)
         old = rows >= 0
         new = ~old
-        n_old = len(self)
-        merged = self.features
-        if bool(old.any()):
-            idx = rows[old]
-            if self.merge_rule == "max":
-                updated = torch.maximum(merged.index_select(0, idx), features[old])
-            else:  # "replace": the frame's feature wins
-                updated = features[old]
-            merged = merged.index_copy(0, idx, updated)
-        self.features = torch.cat([merged, features[new]], dim=0)
-        self.coords = torch.cat([self.coords, coords[new]], dim=0)
+        n_old, n_new = len(self), int(new.sum())
+        dev = coords.device
+        coords_after = torch.cat([self.coords, coords[new]], dim=0)
         ts = self.timestamps.clone()
         ts[rows[old]] = t
-        self.timestamps = torch.cat(
-            [ts, torch.full((int(new.sum()),), t, dtype=torch.int64, device=dev)]
-        )
+        ts = torch.cat([ts, torch.full((n_new,), t, dtype=torch.int64, device=dev)])
         out_rows = rows.clone()
-        out_rows[new] = torch.arange(n_old, n_old + int(new.sum()), device=dev)
-        return self._dequeue(t, out_rows)
+        out_rows[new] = torch.arange(n_old, n_old + n_new, device=dev)
+        keep = self._keep(t, ts)
+        if keep is not None:
+            new_index = torch.full((len(ts),), -1, dtype=torch.int64, device=dev)
+            new_index[keep] = torch.arange(int(keep.sum()), device=dev)
+            coords_after, ts, out_rows = coords_after[keep], ts[keep], new_index[out_rows]
+        plan = MergePlan((self.coords, self.timestamps), coords, t,
+                         (self.max_voxels, self.queue_length), rows[old], old, keep,
+                         out_rows, coords_after, ts)  # fmt: skip
+        if shared:
+            _PLANS.append(plan)
+        return plan
 
     def _rows_of(self, coords: torch.Tensor) -> torch.Tensor:
         """(N,) memory row of each of the frame's unique voxels ``coords`` (N, 4), -1 where
@@ -143,21 +221,18 @@ class PointMemory:
         rows[frame_row[hit]] = torch.nonzero(hit).squeeze(1)
         return rows
 
-    def _dequeue(self, t: int, rows: torch.Tensor) -> torch.Tensor:
-        if len(self) <= self.max_voxels:
-            return rows
-        keep = self.timestamps >= t - self.queue_length + 1
+    def _keep(self, t: int, timestamps: torch.Tensor) -> torch.Tensor | None:
+        """The dequeue: which rows of the merged memory (``timestamps`` (M,)) stay, or None
+        when all do (at most ``max_voxels``)."""
+        if len(timestamps) <= self.max_voxels:
+            return None
+        keep = timestamps >= t - self.queue_length + 1
         if int(keep.sum()) > self.max_voxels:
             # hard bound: keep the newest voxels (stable, so ties keep the earlier rows)
-            order = torch.argsort(-self.timestamps, stable=True)[: self.max_voxels]
+            order = torch.argsort(-timestamps, stable=True)[: self.max_voxels]
             keep = torch.zeros_like(keep)
             keep[order] = True
-        new_index = torch.full((len(self),), -1, dtype=torch.int64, device=keep.device)
-        new_index[keep] = torch.arange(int(keep.sum()), device=keep.device)
-        self.coords = self.coords[keep]
-        self.features = self.features[keep]
-        self.timestamps = self.timestamps[keep]
-        return new_index[rows]
+        return keep
 
     def neighbours(self, coords: torch.Tensor, scale: float) -> torch.Tensor:
         """Rows of memory voxels inside the ``scale``-times enlarged box of ``coords``.
@@ -169,6 +244,22 @@ class PointMemory:
         Returns:
             (Q,) int64 memory rows, sorted, boxes taken per batch item.
         """
+        return self.derived(("neighbours", scale), coords,
+                            lambda: self._neighbours(coords, scale))  # fmt: skip
+
+    def derived(self, key: Any, frame: torch.Tensor, make: Callable[[], Any]) -> Any:
+        """``make()``: data derived from the memory's voxels after the last merge and the
+        frame's voxels ``frame`` alone (a neighbour query, a kernel map), computed once per
+        merge plan, so memories that share the plan (:meth:`merge`) share it too; ``key``
+        names it (with every parameter it depends on)."""
+        plan = self._last_plan
+        if plan is None or plan.coords is not self.coords or not _same(plan.frame, frame):
+            return make()
+        if key not in plan.derived:
+            plan.derived[key] = make()
+        return plan.derived[key]
+
+    def _neighbours(self, coords: torch.Tensor, scale: float) -> torch.Tensor:
         if len(self) == 0 or len(coords) == 0:
             return torch.zeros((0,), dtype=torch.int64, device=self.coords.device)
         coords = coords.to(self.coords.device)

@@ -51,7 +51,12 @@ class MemoryAggregation(nn.Module):
         return self.merge_bn(self.merge(torch.cat([a, b, g], dim=1)))
 
     def forward_at(
-        self, features: torch.Tensor, coords: torch.Tensor, sites: torch.Tensor, batch_size: int
+        self,
+        features: torch.Tensor,
+        coords: torch.Tensor,
+        sites: torch.Tensor,
+        batch_size: int,
+        rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """:meth:`forward` over the sites ``coords`` (Q, 4) ``(batch, x, y, z)`` with
         ``features`` (Q, C), read at ``sites`` (N, 4) only; in eval mode (batch norm on its
@@ -59,19 +64,16 @@ class MemoryAggregation(nn.Module):
         not Q.
 
         Each batch norm is folded into the layer before it (:meth:`folded`), both branches
-        read one (N, 2K) kernel map and one row gather, and the global context enters the
-        merge as one (B, C) product instead of an (N, C) column block.
+        read one (N, 2K) kernel map (``rows``, :meth:`kernel_rows` when not given) and one
+        row gather, and the global context enters the merge as one (B, C) product instead of
+        an (N, C) column block.
         """
         if self.training:
             raise RuntimeError("MemoryAggregation.forward_at is for inference (eval mode)")
-        # one index of the neighbour voxels the sites can reach (the wide branch's 3x3x3
-        # kernel at its dilation reads farthest), shared by both branches
-        reach = int(max(self.wide.dilation))
-        lo, hi = reach_region(sites, reach)
-        index = SiteIndex(coords, lo, hi, margin=reach)
         fold = self.folded(features.dtype, features.device)
         n, c = len(sites), features.shape[1]
-        rows = index.neighbours(sites, fold.offsets)  # (N, 2K): local then wide, Q = absent
+        if rows is None:
+            rows = self.kernel_rows(coords, sites)
         padded = torch.cat([features, features.new_zeros((1, c))])
         x = padded.index_select(0, rows.reshape(-1)).view(n, -1)
         half = x.shape[1] // 2
@@ -87,6 +89,22 @@ class MemoryAggregation(nn.Module):
         out = torch.addmm(g if batch_size == 1 else g.index_select(0, sites[:, 0]), a,
                           fold.merge_a)  # fmt: skip
         return out.addmm_(b, fold.merge_b)
+
+    def kernel_rows(self, coords: torch.Tensor, sites: torch.Tensor) -> torch.Tensor:
+        """(N, 2K) rows of ``coords`` (Q, 4) that the local and then the wide branch read at
+        each of ``sites`` (N, 4), Q where absent: one index of the region the sites can reach
+        (the wide branch's kernel at its dilation reads farthest)."""
+        reach = int(max(self.wide.dilation))
+        lo, hi = reach_region(sites, reach)
+        index = SiteIndex(coords, lo, hi, margin=reach)
+        return index.neighbours(sites, self.offsets(coords.device))
+
+    def offsets(self, device: torch.device) -> torch.Tensor:
+        """(2K, 4) kernel offsets of the local branch, then the wide one."""
+        return torch.cat([
+            kernel_offsets(layer.kernel_size, layer.dilation, device=device)
+            for layer in (self.local, self.wide)
+        ])  # fmt: skip
 
     def folded(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
         """The inference weights of :meth:`forward_at` (eval mode): every batch norm folded
@@ -117,10 +135,7 @@ class MemoryAggregation(nn.Module):
         scale, shift = eval_affine(self.merge_bn)
         w = self.merge.weight.double().t() * scale  # (3C, C)
         c = w.shape[1]
-        offsets = torch.cat([
-            kernel_offsets(layer.kernel_size, layer.dilation, device=device)
-            for layer in (self.local, self.wide)
-        ])  # fmt: skip
+        offsets = self.offsets(device)
         blocks = (local, local_b, wide, wide_b, w[:c], w[c : 2 * c], w[2 * c :], shift)
         put = [t.to(device=device, dtype=dtype).contiguous() for t in blocks]
         return FoldedAggregation(offsets, *put)
@@ -223,8 +238,14 @@ class PointMemoryAdapter(nn.Module):
         if self.read_at_frame and not self.training and not torch.is_grad_enabled():
             # inference: the block read at the frame's voxels only (the same values; the cost
             # follows the frame, not the memory); voxels the memory could not keep read 0
-            agg = self.block.forward_at(memory.features.index_select(0, nb), memory.coords[nb],
-                                        coords, level.batch_size)  # fmt: skip
+            nb_coords = memory.coords[nb]
+            key = ("kernel rows", self.scale,
+                   *(tuple(getattr(layer, a)) for layer in (self.block.local, self.block.wide)
+                     for a in ("kernel_size", "dilation")))  # fmt: skip
+            rows_at = memory.derived(key, coords,
+                                     lambda: self.block.kernel_rows(nb_coords, coords))  # fmt: skip
+            agg = self.block.forward_at(memory.features.index_select(0, nb), nb_coords, coords,
+                                        level.batch_size, rows=rows_at)  # fmt: skip
             agg = torch.where((rows >= 0)[:, None], agg, torch.zeros_like(agg))
             return level.replace_feature(level.features + agg)
         # the frame's own voxels are always inside their box; map them into the neighbour set
