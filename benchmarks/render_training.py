@@ -155,3 +155,7 @@ def trainset_semseg() -> str:
 def recipe2_semseg() -> str:
     return _score_table("recipe2_semseg.json", "mIoU", "mAcc",
                         "whole streams of `data/synth_val12`; MkNet-SV scores 48.4")  # fmt: skip
+
+
+def curve_inst_stage2_sv3000() -> str:
+    return _curve("curve_inst_stage2_sv3000.json", "AP@0.25")
