@@ -8,6 +8,7 @@ from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.image_adapter import (
     ImageMemoryAdapter,
     MemoryTo2DAdapter,
+    grid_sites,
     project_memory,
 )
 from online3d.models.adapters.memory import PointMemory
@@ -68,7 +69,7 @@ def test_project_memory_matches_naive_loop():
     mem = _two_stream_memory(seed=2, channels=3, n=300, span=8)
     K, T = camera()
     Ks, Ts = K.expand(2, 3, 3), T.expand(2, 4, 4)
-    sites, feats = project_memory(mem, 0.1, Ks, Ts, 4, (12, 16))
+    sites, feats = grid_sites(project_memory(mem, 0.1, Ks, Ts, 4, (12, 16)), (12, 16))
     ref: dict = {}
     for c, f in zip(mem.coords.tolist(), mem.features, strict=True):
         centre = (torch.tensor(c[1:], dtype=torch.float32) + 0.5) * 0.1

@@ -7,7 +7,7 @@ import torch
 
 from online3d.models.adapters.point_adapter import MemoryAggregation
 from online3d.sparse import make_sparse
-from online3d.sparse.gather import submanifold_at
+from online3d.sparse.gather import gemm_weight
 from online3d.sparse.kernel_map import SiteIndex, kernel_offsets
 
 
@@ -78,9 +78,10 @@ def test_forward_at_refuses_training_mode() -> None:
         block.forward_at(torch.randn(50, 4), coords, coords, 1)
 
 
-def test_submanifold_at_equals_a_naive_loop() -> None:
-    """out[o] = sum_k W[k] @ in[o + offset_k] over present neighbours, at sites that are
-    inputs and sites that are not, through a region-restricted index."""
+def test_gathered_kernel_map_times_gemm_weight_equals_a_naive_loop() -> None:
+    """The inference read's pieces: a region-restricted index's kernel map, one row gather
+    and :func:`gemm_weight` give out[o] = sum_k W[k] @ in[o + offset_k] over present
+    neighbours, at sites that are inputs and sites that are not."""
     torch.manual_seed(0)
     coords = _sites(300, 1, 9, seed=7)
     feats = torch.randn(len(coords), 5, dtype=torch.float64)
@@ -89,9 +90,12 @@ def test_submanifold_at_equals_a_naive_loop() -> None:
     outs = torch.unique(outs, dim=0)
     lo, hi = outs[:, 1:].min(0).values - 2, outs[:, 1:].max(0).values + 2
     index = SiteIndex(coords, lo, hi, margin=2)
-    got = submanifold_at(weight, 2, feats, index, outs)
-    row = {tuple(c.tolist()): i for i, c in enumerate(coords)}
     offsets = kernel_offsets(3, 2)
+    padded = torch.cat([feats, feats.new_zeros((1, 5))])
+    got = padded[index.neighbours(outs, offsets).reshape(-1)].view(len(outs), -1) @ gemm_weight(
+        weight
+    )
+    row = {tuple(c.tolist()): i for i, c in enumerate(coords)}
     w = weight.reshape(4, 27, 5)
     ref = torch.zeros(len(outs), 4, dtype=torch.float64)
     for n, o in enumerate(outs):
@@ -102,7 +106,7 @@ def test_submanifold_at_equals_a_naive_loop() -> None:
     assert torch.allclose(got, ref, atol=1e-10)
 
 
-def test_kernel_offsets_are_shared_and_per_device() -> None:
+def test_kernel_offsets_are_built_once_per_kernel() -> None:
     a, b = kernel_offsets(3, 2), kernel_offsets((3, 3, 3), (2, 2, 2))
     assert a is b
     assert kernel_offsets(3, 1) is not a

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from online3d.models.norm import RowBatchNorm1d
+from online3d.models.norm import RowBatchNorm1d, eval_affine
 
 
 def _pair(c: int = 4) -> tuple[RowBatchNorm1d, nn.BatchNorm1d]:
@@ -40,3 +40,19 @@ def test_one_row_in_training_uses_and_keeps_the_running_statistics():
     y.sum().backward()
     assert a.weight.grad is not None and x.grad is not None
     assert set(a.state_dict()) == set(b.state_dict())  # checkpoints load either way
+
+
+def test_eval_affine_folds_a_batch_norm_and_the_bias_before_it():
+    """bn(y + bias) = y * scale + shift in eval mode, with and without a bias."""
+    torch.manual_seed(0)
+    bn = torch.nn.BatchNorm1d(6).eval()
+    with torch.no_grad():
+        bn.weight.normal_()
+        bn.bias.normal_()
+        bn.running_mean.normal_()
+        bn.running_var.uniform_(0.2, 3.0)
+    y, bias = torch.randn(10, 6), torch.randn(6)
+    for b in (None, bias):
+        scale, shift = eval_affine(bn, b)
+        ref = bn(y if b is None else y + b)
+        assert torch.allclose((y.double() * scale + shift).float(), ref, atol=1e-5)

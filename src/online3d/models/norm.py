@@ -9,6 +9,9 @@ buffers are those of ``nn.BatchNorm1d``, so checkpoints load either way.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -26,19 +29,41 @@ class RowBatchNorm1d(nn.BatchNorm1d):
         return super().forward(x)
 
 
-def eval_affine(bn: nn.BatchNorm1d | nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+def eval_affine(
+    bn: nn.BatchNorm1d | nn.BatchNorm2d, bias: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(C,) float64 ``scale`` and ``shift`` of a batch norm in eval mode (on its running
-    statistics): ``bn(x) = x * scale + shift`` per channel, for folding it into the layer
-    before it."""
+    statistics) after a layer with output ``bias`` (or none): ``bn(y + bias) = y * scale +
+    shift`` per channel, for folding it into that layer."""
     scale = bn.weight.double() / torch.sqrt(bn.running_var.double() + bn.eps)
-    return scale, bn.bias.double() - bn.running_mean.double() * scale
+    shift = bn.bias.double() - bn.running_mean.double() * scale
+    return scale, shift if bias is None else shift + bias.double() * scale
 
 
-def version_key(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
-    """A key that changes whenever one of ``tensors`` is replaced or written in place (an
-    optimiser step, ``load_state_dict``, a move to another device): for caches of weights
-    derived from them."""
-    return tuple((t.data_ptr(), t._version) for t in tensors)
+class FoldedWeights:
+    """A cache of inference weights derived from a module's tensors (batch norms folded into
+    the layers before them): rebuilt whenever one of those tensors is replaced or written in
+    place (an optimiser step, ``load_state_dict``) and for another dtype or device."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._value: Any = None
+
+    def get(self, sources: list[torch.Tensor], dtype: torch.dtype, device: torch.device,
+            build: Callable[[], Any]) -> Any:  # fmt: skip
+        """``build()`` (run without autograd), or its cached value while ``sources``,
+        ``dtype`` and ``device`` are unchanged."""
+        key = (dtype, str(device), tuple((t.data_ptr(), t._version) for t in sources))
+        if self._key != key:
+            with torch.no_grad():
+                self._value = build()
+            self._key = key
+        return self._value
+
+
+def bn_tensors(*norms: nn.modules.batchnorm._BatchNorm) -> list[torch.Tensor]:
+    """The parameters and running statistics of batch norms (what a fold reads)."""
+    return [t for bn in norms for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var)]
 
 
 class _SyncStats(torch.autograd.Function):

@@ -20,7 +20,7 @@ from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
-from online3d.models.norm import RowBatchNorm1d, eval_affine, version_key
+from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, eval_affine
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 
@@ -89,7 +89,8 @@ def project_memory(
     image_stride: int,
     size: tuple[int, int],
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """Memory voxel centres projected into the current views, max-pooled per feature pixel.
+    """Memory voxel centres projected into the current views, max-pooled per feature pixel,
+    as a dense grid over the (small) feature maps.
 
     Args:
         memory: point memory (coords (M, 4) = batch + world voxel at edge ``voxel_size``).
@@ -98,29 +99,10 @@ def project_memory(
         image_stride: stride of the image level; size: its (h, w).
 
     Returns:
-        None if nothing projects inside, else ``(sites (S, 3) int64 (b, row, col),
-        features (S, C))`` with the channel-wise max over voxels landing on one site.
+        None if nothing projects inside, else ``(pooled (B * h * w, C), touched (B * h * w,)
+        bool)`` in (b, row, col) order: the channel-wise max over the voxels landing on each
+        pixel, -inf where none does (:func:`grid_sites` lists the touched ones).
     """
-    grid = _project_grid(memory, voxel_size, K, T_wc, image_stride, size)
-    if grid is None:
-        return None
-    pooled, touched = grid
-    h, w = size
-    sites = torch.nonzero(touched).squeeze(1)
-    uniq = torch.stack([sites // (h * w), (sites // w) % h, sites % w], dim=1)
-    return uniq, pooled.index_select(0, sites)
-
-
-def _project_grid(
-    memory: PointMemory,
-    voxel_size: float,
-    K: torch.Tensor,
-    T_wc: torch.Tensor,
-    image_stride: int,
-    size: tuple[int, int],
-) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """:func:`project_memory` as a dense grid: ``(pooled (B * h * w, C)``, -inf where nothing
-    lands, ``touched (B * h * w,) bool)`` in (b, row, col) order, or None."""
     if len(memory) == 0:
         return None
     h, w = size
@@ -146,6 +128,18 @@ def _project_grid(
     return grid, touched
 
 
+def grid_sites(
+    grid: tuple[torch.Tensor, torch.Tensor], size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The touched pixels of :func:`project_memory`'s grid: ``(sites (S, 3) int64 (b, row,
+    col)`` in that order, each once, ``features (S, C))``."""
+    pooled, touched = grid
+    h, w = size
+    sites = torch.nonzero(touched).squeeze(1)
+    uniq = torch.stack([sites // (h * w), (sites // w) % h, sites % w], dim=1)
+    return uniq, pooled.index_select(0, sites)
+
+
 class MemoryTo2DAdapter(nn.Module):
     """Projects a point memory level into the current view as dense 2D features.
 
@@ -166,7 +160,7 @@ class MemoryTo2DAdapter(nn.Module):
         convolutions over the (small) feature grid, batch norms folded in, masked to the
         projected pixels: the same outputs (within 1e-5) without sparse kernel maps. False:
         the sparse layers, as in training."""
-        self._folded: tuple[tuple, tuple[torch.Tensor, ...]] | None = None
+        self._folded = FoldedWeights()
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -175,29 +169,25 @@ class MemoryTo2DAdapter(nn.Module):
 
     def folded(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
         """``(w1, b1, w2, b2)``: the two layers as dense conv2d weights (C_out, C_in, 3, 3)
-        with their batch norms folded in; rebuilt whenever one of their tensors changes."""
-        parts = [self.conv1.weight, self.conv2.weight]
-        for bn in (self.bn1, self.bn2):
-            parts += [bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        key = (dtype, str(device), version_key(parts))
-        if self._folded is None or self._folded[0] != key:
-            with torch.no_grad():
-                out = []
-                for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2)):
-                    scale, shift = eval_affine(bn)
-                    if conv.bias is not None:
-                        shift = shift + conv.bias.double() * scale
-                    # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
-                    wt = conv.weight.double().permute(0, 3, 1, 2) * scale[:, None, None, None]
-                    out += [wt.to(device=device, dtype=dtype).contiguous(),
-                            shift.to(device=device, dtype=dtype)]  # fmt: skip
-            self._folded = (key, tuple(out))
-        return self._folded[1]
+        with their batch norms folded in; cached until one of their tensors changes."""
+        sources = [self.conv1.weight, self.conv2.weight, *bn_tensors(self.bn1, self.bn2)]
+
+        def build() -> tuple[torch.Tensor, ...]:
+            out = []
+            for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2)):
+                scale, shift = eval_affine(bn, conv.bias)
+                # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
+                wt = conv.weight.double().permute(0, 3, 1, 2) * scale[:, None, None, None]
+                out += [wt.to(device=device, dtype=dtype).contiguous(),
+                        shift.to(device=device, dtype=dtype)]  # fmt: skip
+            return tuple(out)
+
+        return self._folded.get(sources, dtype, device, build)
 
     def _dense_forward(
         self, grid: tuple[torch.Tensor, torch.Tensor], batch_size: int, size: tuple[int, int]
     ) -> torch.Tensor:
-        """The inference path of :meth:`forward` over :func:`_project_grid`'s grid."""
+        """The inference path of :meth:`forward` over :func:`project_memory`'s grid."""
         pooled, touched = grid
         h, w = size
         x = torch.where(touched[:, None], pooled, 0.0).view(batch_size, h, w, -1)
@@ -226,12 +216,11 @@ class MemoryTo2DAdapter(nn.Module):
             K: (B, 3, 3) and T_wc: (B, 4, 4) of the current frames.
             image_stride: the image level's stride; size: its (h, w).
         """
+        grid = project_memory(memory, voxel_size, K, T_wc, image_stride, size)
         if self.dense_eval and not self.training and not torch.is_grad_enabled():
-            grid = _project_grid(memory, voxel_size, K, T_wc, image_stride, size)
             return None if grid is None else self._dense_forward(grid, batch_size, size)
-        projected = project_memory(memory, voxel_size, K, T_wc, image_stride, size)
         h, w = size
-        if projected is None:
+        if grid is None:
             if not self.training:
                 return None
             # training: both norms still run (on no rows) and a zero map comes out, so that a
@@ -240,7 +229,7 @@ class MemoryTo2DAdapter(nn.Module):
             empty = self.bn1.weight.new_zeros((0, self.out_channels))
             y = self.bn2(self.bn1(empty).relu())
         else:
-            uniq, pooled = projected
+            uniq, pooled = grid_sites(grid, size)
             x = SparseConvTensor(pooled, uniq.to(torch.int32).contiguous(), [h, w], batch_size)
             y1 = self.conv1(x)
             y1 = y1.replace_feature(self.bn1(y1.features).relu())

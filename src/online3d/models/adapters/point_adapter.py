@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from online3d.models.adapters.memory import MERGE_RULES, PointMemory
-from online3d.models.norm import RowBatchNorm1d, eval_affine, version_key
+from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, eval_affine
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
 from online3d.sparse.gather import gemm_weight, reach_region
@@ -36,7 +36,7 @@ class MemoryAggregation(nn.Module):
         self.wide_bn = RowBatchNorm1d(c)
         self.merge = nn.Linear(3 * c, c, bias=False)
         self.merge_bn = RowBatchNorm1d(c)
-        self._folded: tuple[tuple, FoldedAggregation] | None = None
+        self._folded = FoldedWeights()
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -93,52 +93,40 @@ class MemoryAggregation(nn.Module):
     def kernel_rows(self, coords: torch.Tensor, sites: torch.Tensor) -> torch.Tensor:
         """(N, 2K) rows of ``coords`` (Q, 4) that the local and then the wide branch read at
         each of ``sites`` (N, 4), Q where absent: one index of the region the sites can reach
-        (the wide branch's kernel at its dilation reads farthest)."""
+        (the wide branch's kernel at its dilation reads farthest). It depends on the
+        coordinates and :meth:`kernel_key` alone."""
         reach = int(max(self.wide.dilation))
         lo, hi = reach_region(sites, reach)
         index = SiteIndex(coords, lo, hi, margin=reach)
-        return index.neighbours(sites, self.offsets(coords.device))
+        offsets = torch.cat([kernel_offsets(ks, dil, device=coords.device)
+                             for ks, dil in self.kernel_key()])  # fmt: skip
+        return index.neighbours(sites, offsets)
 
-    def offsets(self, device: torch.device) -> torch.Tensor:
-        """(2K, 4) kernel offsets of the local branch, then the wide one."""
-        return torch.cat([
-            kernel_offsets(layer.kernel_size, layer.dilation, device=device)
-            for layer in (self.local, self.wide)
-        ])  # fmt: skip
+    def kernel_key(self) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+        """``((kernel size, dilation) of the local branch, (...) of the wide one)``."""
+        return tuple((tuple(layer.kernel_size), tuple(layer.dilation))
+                     for layer in (self.local, self.wide))  # fmt: skip
 
     def folded(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
         """The inference weights of :meth:`forward_at` (eval mode): every batch norm folded
-        into the layer before it, in GEMM layout. Built once and rebuilt whenever a weight,
-        batch-norm parameter or running statistic changes (an optimiser step, a loaded state,
-        a move to another device or dtype)."""
-        parts = [self.local.weight, self.wide.weight, self.merge.weight]
-        for bn in (self.local_bn, self.wide_bn, self.merge_bn):
-            parts += [bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        key = (dtype, str(device), version_key(parts))
-        if self._folded is not None and self._folded[0] == key:
-            return self._folded[1]
-        with torch.no_grad():
-            fold = self._fold(dtype, device)
-        self._folded = (key, fold)
-        return fold
+        into the layer before it, in GEMM layout; cached until one of the tensors they come
+        from changes (:class:`~online3d.models.norm.FoldedWeights`)."""
+        sources = [self.local.weight, self.wide.weight, self.merge.weight,
+                   *bn_tensors(self.local_bn, self.wide_bn, self.merge_bn)]  # fmt: skip
+        return self._folded.get(sources, dtype, device, lambda: self._fold(dtype, device))
 
     def _fold(self, dtype: torch.dtype, device: torch.device) -> FoldedAggregation:
         def conv(layer: SubMConv3d, bn: RowBatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-            scale, shift = eval_affine(bn)
-            w = gemm_weight(layer.weight).double() * scale
-            if layer.bias is not None:
-                shift = shift + layer.bias.double() * scale
-            return w, shift
+            scale, shift = eval_affine(bn, layer.bias)
+            return gemm_weight(layer.weight).double() * scale, shift
 
         local, local_b = conv(self.local, self.local_bn)
         wide, wide_b = conv(self.wide, self.wide_bn)
         scale, shift = eval_affine(self.merge_bn)
         w = self.merge.weight.double().t() * scale  # (3C, C)
         c = w.shape[1]
-        offsets = self.offsets(device)
         blocks = (local, local_b, wide, wide_b, w[:c], w[c : 2 * c], w[2 * c :], shift)
-        put = [t.to(device=device, dtype=dtype).contiguous() for t in blocks]
-        return FoldedAggregation(offsets, *put)
+        return FoldedAggregation(*(t.to(device=device, dtype=dtype).contiguous() for t in blocks))
 
 
 @dataclass(frozen=True)
@@ -146,14 +134,12 @@ class FoldedAggregation:
     """:class:`MemoryAggregation`'s inference weights with its batch norms folded in.
 
     Attributes:
-        offsets: (2K, 4) int64 kernel offsets, the local branch's then the wide one's.
         local, wide: (K * C, C) GEMM weights of the two branches; ``local_bias``,
             ``wide_bias``: (C,).
         merge_a, merge_b, merge_g: (C, C) blocks of the merge for the local, wide and global
             features; ``merge_bias``: (C,).
     """
 
-    offsets: torch.Tensor
     local: torch.Tensor
     local_bias: torch.Tensor
     wide: torch.Tensor
@@ -239,9 +225,7 @@ class PointMemoryAdapter(nn.Module):
             # inference: the block read at the frame's voxels only (the same values; the cost
             # follows the frame, not the memory); voxels the memory could not keep read 0
             nb_coords = memory.coords[nb]
-            key = ("kernel rows", self.scale,
-                   *(tuple(getattr(layer, a)) for layer in (self.block.local, self.block.wide)
-                     for a in ("kernel_size", "dilation")))  # fmt: skip
+            key = ("kernel rows", self.scale, self.block.kernel_key())
             rows_at = memory.derived(key, coords,
                                      lambda: self.block.kernel_rows(nb_coords, coords))  # fmt: skip
             agg = self.block.forward_at(memory.features.index_select(0, nb), nb_coords, coords,
