@@ -85,6 +85,49 @@ def test_project_memory_matches_naive_loop():
         assert torch.allclose(got[k], ref[k])
 
 
+def test_projection_is_shared_by_memories_in_one_state_and_follows_the_camera():
+    """In inference the segmenter's and the detector's memory levels on one stream hold the
+    same voxels (one merge plan): the projection is computed once for both, each pools its
+    own features, and a moved camera or another stride is projected anew. The single-view
+    path (one matrix) equals the per-voxel camera path."""
+    g = torch.Generator().manual_seed(4)
+    xy = torch.randint(-8, 8, (300, 2), generator=g)
+    z = torch.randint(5, 30, (300, 1), generator=g)
+    coords = torch.unique(torch.cat([torch.zeros(300, 1, dtype=torch.int64), xy, z], 1), dim=0)
+    K, T = camera()
+    T2 = T.clone()
+    T2[0, 3] = 0.3
+    with torch.no_grad():
+        a, b = PointMemory(3, 10_000), PointMemory(5, 10_000)
+        a.merge(coords, torch.randn(len(coords), 3, generator=g), 0)
+        b.merge(coords, torch.randn(len(coords), 5, generator=g), 0)
+        assert a.coords is b.coords  # the shared plan
+        calls = []
+        import online3d.models.adapters.image_adapter as ia
+
+        real = ia._projection
+        ia._projection = lambda *args: calls.append(1) or real(*args)
+        try:
+            ga = project_memory(a, 0.1, K[None], T[None], 4, (12, 16))
+            gb = project_memory(b, 0.1, K[None], T[None], 4, (12, 16))
+            assert len(calls) == 1
+            moved = project_memory(b, 0.1, K[None], T2[None], 4, (12, 16))
+            coarse = project_memory(b, 0.1, K[None], T[None], 8, (6, 8))
+            assert len(calls) == 3
+        finally:
+            ia._projection = real
+    with torch.enable_grad():  # the uncached path, per-voxel cameras (batch of 2, item 0)
+        ref_a = project_memory(a, 0.1, K.expand(2, 3, 3), T.expand(2, 4, 4), 4, (12, 16))
+        ref_b = project_memory(b, 0.1, K.expand(2, 3, 3), T.expand(2, 4, 4), 4, (12, 16))
+        ref_moved = project_memory(b, 0.1, K.expand(2, 3, 3), T2.expand(2, 4, 4), 4, (12, 16))
+    cells = 12 * 16
+    for got, ref in ((ga, ref_a), (gb, ref_b), (moved, ref_moved)):
+        assert torch.equal(got[1], ref[1][:cells]) and int(got[1].sum()) > 10
+        assert torch.equal(got[0], ref[0][:cells])
+    assert not torch.equal(moved[1], gb[1])
+    assert coarse[0].shape == (6 * 8, 5)
+
+
 def test_to2d_adapter_is_zero_at_init_and_local_when_trained():
     mem = PointMemory(4, max_voxels=100)
     mem.merge(torch.tensor([[0, 0, 0, 20]]), torch.ones(1, 4), 0)  # on the optical axis

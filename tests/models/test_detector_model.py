@@ -255,6 +255,7 @@ def test_inference_reads_the_point_adapters_at_the_frame_voxels_only(sv_and_onli
     for fast in (True, False):
         for m in adapters:
             m.read_at_frame = fast
+            m.block.bf16_gemm = False  # float32: the 1e-5 comparison
         state = online.new_state()
         with torch.no_grad():
             runs.append(([online(b, state) for b in stream], state))
@@ -265,6 +266,40 @@ def test_inference_reads_the_point_adapters_at_the_frame_voxels_only(sv_and_onli
         other = full_state.point_memory[k]
         assert torch.equal(mem.coords, other.coords)
         assert torch.allclose(mem.features, other.features, atol=1e-5)
+
+
+def test_bf16_point_adapters_stay_close_on_a_stream(sv_and_online) -> None:  # noqa: ANN001
+    """The point adapters' bfloat16 GEMMs (the default where the CPU has them) move the
+    levels by a small fraction of the adapters' own contribution, step after step, and
+    leave the memory's voxels as they are."""
+    from online3d.models.adapters.point_adapter import PointMemoryAdapter
+    from online3d.sparse.gather import cpu_bf16_matmul
+
+    if not cpu_bf16_matmul():
+        pytest.skip("this CPU has no native bfloat16 GEMM")
+    sv = sv_and_online[0]
+    online = copy.deepcopy(sv_and_online[1])
+    with torch.no_grad():
+        for p in online.adapters.parameters():
+            p.normal_(0, 0.2)
+    adapters = [m for m in online.modules() if isinstance(m, PointMemoryAdapter)]
+    stream = _stream(4)
+    runs = []
+    for low in (True, False):
+        for m in adapters:
+            m.block.bf16_gemm = low
+        state = online.new_state()
+        with torch.no_grad():
+            runs.append(([online(b, state) for b in stream], state))
+    with torch.no_grad():
+        plain = [sv(b) for b in stream]
+    (low_out, low_state), (exact_out, exact_state) = runs
+    for a, b, c in zip(low_out, exact_out, plain, strict=True):
+        effect = _max_diff(b.levels, c.levels)  # what the adapters add
+        assert effect > 1e-3
+        assert _max_diff(a.levels, b.levels) < 0.05 * effect
+    for k, mem in low_state.point_memory.items():
+        assert torch.equal(mem.coords, exact_state.point_memory[k].coords)
 
 
 def test_config_round_trips_through_json_dicts() -> None:

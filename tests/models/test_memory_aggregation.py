@@ -7,7 +7,7 @@ import torch
 
 from online3d.models.adapters.point_adapter import MemoryAggregation
 from online3d.sparse import make_sparse
-from online3d.sparse.gather import gemm_weight
+from online3d.sparse.gather import cpu_bf16_matmul, gemm_weight
 from online3d.sparse.kernel_map import SiteIndex, kernel_offsets
 
 
@@ -28,6 +28,7 @@ def _random_block(c: int, seed: int) -> MemoryAggregation:
         for bn in (block.local_bn, block.wide_bn, block.merge_bn):
             bn.running_mean.normal_(0, 0.5)
             bn.running_var.uniform_(0.2, 2.0)
+    block.bf16_gemm = False  # float32: the exact comparisons below
     return block.eval()
 
 
@@ -111,3 +112,20 @@ def test_kernel_offsets_are_built_once_per_kernel() -> None:
     assert a is b
     assert kernel_offsets(3, 1) is not a
     assert a.shape == (27, 4) and int(a[:, 1:].abs().max()) == 2
+
+
+@pytest.mark.skipif(not cpu_bf16_matmul(), reason="this CPU has no native bfloat16 GEMM")
+def test_bf16_gemms_stay_close_to_float32() -> None:
+    """With ``bf16_gemm`` the two kernel GEMMs run in bfloat16 (float32 accumulation): the
+    outputs move, but by about bfloat16's rounding (2^-8) of their scale, not more."""
+    block = _random_block(16, seed=7)
+    coords = _sites(900, 1, 14, seed=8)
+    feats = torch.randn(len(coords), 16)
+    at = torch.arange(0, len(coords), 2)
+    with torch.no_grad():
+        exact = block.forward_at(feats, coords, coords[at], 1)
+        block.bf16_gemm = True
+        low = block.forward_at(feats, coords, coords[at], 1)
+    assert low.dtype == torch.float32
+    err = (low - exact).abs().max() / exact.abs().max()
+    assert 0 < err < 2e-2

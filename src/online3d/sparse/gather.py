@@ -10,6 +10,8 @@ dilation]`` (absent neighbours zero) at the output sites only, as one (N, K) ker
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -28,3 +30,19 @@ def gemm_weight(weight: torch.Tensor, dtype: torch.dtype | None = None) -> torch
     w = weight.reshape(c_out, -1, weight.shape[-1])  # (C_out, K, C_in)
     w = w.permute(1, 2, 0).reshape(-1, c_out)
     return w if dtype is None else w.to(dtype)
+
+
+@functools.cache
+def cpu_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices natively (oneDNN with AVX512-BF16 or
+    AMX), so that a bfloat16 GEMM with float32 accumulation beats float32's.
+    ``ONLINE3D_FP32=1`` answers False (float32 everywhere)."""
+    import os
+
+    if os.environ.get("ONLINE3D_FP32", "") not in ("", "0"):
+        return False
+    try:
+        return bool(torch.backends.mkldnn.is_available()
+                    and torch.ops.mkldnn._is_mkldnn_bf16_supported())  # fmt: skip
+    except (AttributeError, RuntimeError):
+        return False

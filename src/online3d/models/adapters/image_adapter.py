@@ -102,30 +102,63 @@ def project_memory(
         None if nothing projects inside, else ``(pooled (B * h * w, C), touched (B * h * w,)
         bool)`` in (b, row, col) order: the channel-wise max over the voxels landing on each
         pixel, -inf where none does (:func:`grid_sites` lists the touched ones).
+
+    In inference the projection (which voxels land on which pixel) is computed once per
+    memory state and view (:meth:`PointMemory.cached`): the segmenter's and the detector's
+    levels on one stream share it.
     """
     if len(memory) == 0:
         return None
-    h, w = size
-    b = memory.coords[:, 0]
-    centres = (memory.coords[:, 1:].to(K.dtype) + 0.5) * voxel_size
-    uvz = project_to_pixels(centres, K[b], T_wc[b])
-    px = torch.floor((uvz[:, 0] + 0.5) / image_stride).to(torch.int64)
-    py = torch.floor((uvz[:, 1] + 0.5) / image_stride).to(torch.int64)
-    ok = (uvz[:, 2] > 0.05) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
-    if not bool(ok.any()):
-        return None
-    feats = memory.features[ok]
-    # one cell per (image, row, col): a dense max-pool over the (small) feature grid; no sort
-    # of the projected voxels
-    cell = (b[ok] * h + py[ok]) * w + px[ok]
     batch_size = int(K.shape[0])
+    if torch.is_grad_enabled():
+        where = _projection(memory.coords, voxel_size, K, T_wc, image_stride, size)
+    else:  # the other model's level on the same stream holds the same voxels: project once
+        camera = (tuple(K.detach().flatten().tolist()), tuple(T_wc.detach().flatten().tolist()))
+        key = ("projection", voxel_size, image_stride, tuple(size), camera)
+        where = memory.cached(key, lambda: _projection(memory.coords, voxel_size, K, T_wc,
+                                                       image_stride, size))  # fmt: skip
+    if where is None:
+        return None
+    rows, cell, touched = where
+    feats = memory.features.index_select(0, rows)
     c = feats.shape[1]
+    h, w = size
     grid = feats.new_full((batch_size * h * w, c), float("-inf")).scatter_reduce(
         0, cell.view(-1, 1).expand(-1, c), feats, reduce="amax", include_self=False
     )
-    touched = torch.zeros(batch_size * h * w, dtype=torch.bool, device=cell.device)
-    touched[cell] = True
     return grid, touched
+
+
+def _projection(
+    coords: torch.Tensor,
+    voxel_size: float,
+    K: torch.Tensor,
+    T_wc: torch.Tensor,
+    image_stride: int,
+    size: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Where memory voxels ``coords`` (M, 4) land in the current views: ``(rows (P,) of
+    those inside a view, their cells (P,) in (b, row, col) order, touched (B * h * w,)
+    bool)``, or None if none does. A single view (B = 1) is projected with one matrix."""
+    h, w = size
+    b = coords[:, 0]
+    centres = (coords[:, 1:].to(K.dtype) + 0.5) * voxel_size
+    if K.shape[0] == 1:
+        uvz = project_to_pixels(centres, K[0], T_wc[0])
+    else:
+        uvz = project_to_pixels(centres, K[b], T_wc[b])
+    px = torch.floor((uvz[:, 0] + 0.5) / image_stride).to(torch.int64)
+    py = torch.floor((uvz[:, 1] + 0.5) / image_stride).to(torch.int64)
+    ok = (uvz[:, 2] > 0.05) & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    rows = torch.nonzero(ok).squeeze(1)
+    if len(rows) == 0:
+        return None
+    # one cell per (image, row, col): a dense max-pool over the (small) feature grid; no sort
+    # of the projected voxels
+    cell = (b[rows] * h + py[rows]) * w + px[rows]
+    touched = torch.zeros(int(K.shape[0]) * h * w, dtype=torch.bool, device=cell.device)
+    touched[cell] = True
+    return rows, cell, touched
 
 
 def grid_sites(

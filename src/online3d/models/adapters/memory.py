@@ -259,6 +259,18 @@ class PointMemory:
             plan.derived[key] = make()
         return plan.derived[key]
 
+    def cached(self, key: Any, make: Callable[[], Any]) -> Any:
+        """``make()``: data derived from the memory's voxels alone (their projection into a
+        view), computed once per merge plan like :meth:`derived`; ``key`` names it with every
+        parameter it depends on."""
+        plan = self._last_plan
+        if plan is None or plan.coords is not self.coords:
+            return make()
+        key = ("memory", key)
+        if key not in plan.derived:
+            plan.derived[key] = make()
+        return plan.derived[key]
+
     def _neighbours(self, coords: torch.Tensor, scale: float) -> torch.Tensor:
         if len(self) == 0 or len(coords) == 0:
             return torch.zeros((0,), dtype=torch.int64, device=self.coords.device)

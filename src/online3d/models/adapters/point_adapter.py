@@ -17,8 +17,13 @@ from online3d.models.adapters.memory import MERGE_RULES, PointMemory
 from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, eval_affine
 from online3d.sparse import SparseConvTensor, SubMConv3d, batch_index, global_pool, make_sparse
 from online3d.sparse import world_coords as grid_to_world
-from online3d.sparse.gather import gemm_weight, reach_region
+from online3d.sparse.gather import cpu_bf16_matmul, gemm_weight, reach_region
 from online3d.sparse.kernel_map import SiteIndex, kernel_offsets
+
+BF16_MIN_CHANNELS = 64
+"""The narrowest block whose bfloat16 GEMMs pay: on this project's AVX512-BF16 CPU, at
+steady state, 64- and 128-channel blocks ran 8-30 % faster in bfloat16, 16- and 32-channel
+ones 7-9 % slower (the conversion and oneDNN's small-matrix path cost more than they save)."""
 
 
 class MemoryAggregation(nn.Module):
@@ -37,6 +42,14 @@ class MemoryAggregation(nn.Module):
         self.merge = nn.Linear(3 * c, c, bias=False)
         self.merge_bn = RowBatchNorm1d(c)
         self._folded = FoldedWeights()
+        self.bf16_gemm = cpu_bf16_matmul() and channels >= BF16_MIN_CHANNELS
+        """True: :meth:`forward_at` runs its two kernel GEMMs (the (N, K * C) row gather times
+        the (K * C, C) weights, most of its time) in bfloat16 with float32 accumulation; the
+        merge stays float32. Its outputs differ from float32's by ~1e-2 of their scale
+        (``tests/models/test_memory_aggregation.py``). False: float32 throughout (within 1e-5
+        of :meth:`forward`). Only float32 CPU inputs take the bfloat16 path. The default is
+        True where the CPU multiplies bfloat16 natively and the block is at least
+        :data:`BF16_MIN_CHANNELS` wide."""
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -74,11 +87,18 @@ class MemoryAggregation(nn.Module):
         n, c = len(sites), features.shape[1]
         if rows is None:
             rows = self.kernel_rows(coords, sites)
-        padded = torch.cat([features, features.new_zeros((1, c))])
+        low = (self.bf16_gemm and features.dtype == torch.float32
+               and features.device.type == "cpu")  # fmt: skip
+        src = features.to(torch.bfloat16) if low else features
+        padded = torch.cat([src, src.new_zeros((1, c))])
         x = padded.index_select(0, rows.reshape(-1)).view(n, -1)
         half = x.shape[1] // 2
-        a = torch.addmm(fold.local_bias, x[:, :half], fold.local).relu_()
-        b = torch.addmm(fold.wide_bias, x[:, half:], fold.wide).relu_()
+        if low:
+            a = torch.mm(x[:, :half], fold.local_bf16).float().add_(fold.local_bias).relu_()
+            b = torch.mm(x[:, half:], fold.wide_bf16).float().add_(fold.wide_bias).relu_()
+        else:
+            a = torch.addmm(fold.local_bias, x[:, :half], fold.local).relu_()
+            b = torch.addmm(fold.wide_bias, x[:, half:], fold.wide).relu_()
         if batch_size == 1:
             mean = features.sum(0, keepdim=True) / max(len(features), 1)
         else:
@@ -126,7 +146,9 @@ class MemoryAggregation(nn.Module):
         w = self.merge.weight.double().t() * scale  # (3C, C)
         c = w.shape[1]
         blocks = (local, local_b, wide, wide_b, w[:c], w[c : 2 * c], w[2 * c :], shift)
-        return FoldedAggregation(*(t.to(device=device, dtype=dtype).contiguous() for t in blocks))
+        out = [t.to(device=device, dtype=dtype).contiguous() for t in blocks]
+        low = [t.to(device=device, dtype=torch.bfloat16).contiguous() for t in (local, wide)]
+        return FoldedAggregation(*out, *low)
 
 
 @dataclass(frozen=True)
@@ -138,6 +160,8 @@ class FoldedAggregation:
             ``wide_bias``: (C,).
         merge_a, merge_b, merge_g: (C, C) blocks of the merge for the local, wide and global
             features; ``merge_bias``: (C,).
+        local_bf16, wide_bf16: ``local`` and ``wide`` in bfloat16 (rounded once from the
+            float64 fold), for :attr:`MemoryAggregation.bf16_gemm`.
     """
 
     local: torch.Tensor
@@ -148,6 +172,8 @@ class FoldedAggregation:
     merge_b: torch.Tensor
     merge_g: torch.Tensor
     merge_bias: torch.Tensor
+    local_bf16: torch.Tensor
+    wide_bf16: torch.Tensor
 
 
 class PointMemoryAdapter(nn.Module):
