@@ -46,6 +46,10 @@ def curve_semseg_sv3k() -> str:
     return _sv_curve("curve_semseg_sv3k.json", ("mIoU",))
 
 
+def curve_semseg_sv120() -> str:
+    return _sv_curve("curve_semseg_sv120.json", ("mIoU",))
+
+
 def _curve(path: str, metric: str) -> str:
     d = load(path)
     cols = d["protocol"]["columns"]
@@ -155,6 +159,11 @@ def trainset_semseg() -> str:
 def recipe2_semseg() -> str:
     return _score_table("recipe2_semseg.json", "mIoU", "mAcc",
                         "whole streams of `data/synth_val12`; MkNet-SV scores 48.4")  # fmt: skip
+
+
+def rooms120_semseg() -> str:
+    return _score_table("rooms120_semseg.json", "mIoU", "mAcc", "whole streams and clips of "
+                        "10 keyframes of `data/synth_val12`")  # fmt: skip
 
 
 def curve_inst_stage2_sv3000() -> str:

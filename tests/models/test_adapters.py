@@ -46,6 +46,32 @@ def test_image_adapter_channel_shift():
     assert torch.allclose(c2, ad.r1(x2)[:, :k])
 
 
+def test_image_adapter_folded_inference_equals_the_layers():
+    """In inference the body's batch norms are folded into its convolutions: the same output
+    and cache as the layers (within 1e-5), and the fold follows a changed state."""
+    torch.manual_seed(3)
+    ad = ImageMemoryAdapter(16, tau=8)
+    with torch.no_grad():
+        for p in ad.parameters():
+            p.normal_(0, 0.3)
+        for bn in (ad.body[1], ad.body[4]):
+            bn.running_mean.normal_(0, 0.5)
+            bn.running_var.uniform_(0.2, 2.0)
+    ad.eval()
+    x, cache, extra = torch.randn(2, 16, 6, 7), torch.randn(2, 1, 6, 7), torch.randn(2, 8, 6, 7)
+    for _ in range(2):
+        with torch.no_grad():
+            fast = ad(x, cache, extra)
+            ad.fold_eval = False
+            ref = ad(x, cache, extra)
+            ad.fold_eval = True
+        assert (fast[0] - ref[0]).abs().max() < 1e-5 and torch.equal(fast[1], ref[1])
+        assert (ref[0] - x).abs().max() > 0.1  # the body contributes
+        with torch.no_grad():  # a new state: the fold is rebuilt
+            ad.body[0].weight.mul_(1.5)
+            ad.body[4].running_var.mul_(2.0)
+
+
 def camera(z: float = 0.0):
     K = torch.tensor([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
     T = torch.eye(4)

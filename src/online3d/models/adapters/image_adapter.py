@@ -50,6 +50,12 @@ class ImageMemoryAdapter(nn.Module):
             nn.BatchNorm2d(inner),
         )
         self.r2 = nn.Conv2d(inner, channels, 1, bias=True)
+        self.fold_eval = True
+        """True (default): inference (eval mode, no autograd) runs the body's two 3x3
+        convolutions with their batch norms folded in (cached until a weight or statistic
+        changes): the same outputs within 1e-5, two fewer passes over the maps. False: the
+        layers as in training."""
+        self._folded = FoldedWeights()
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -78,7 +84,30 @@ class ImageMemoryAdapter(nn.Module):
             if cache is None or cache.shape != new_cache.shape:
                 cache = torch.zeros_like(new_cache)
             y = torch.cat([cache, y[:, self.shift :]], dim=1)
-        return x + self.r2(self.body(y)), new_cache
+        return x + self.r2(self._body(y)), new_cache
+
+    def _body(self, y: torch.Tensor) -> torch.Tensor:
+        if not self.fold_eval or self.training or torch.is_grad_enabled():
+            return self.body(y)
+        w1, b1, w2, b2 = self.folded(y.dtype, y.device)
+        return F.conv2d(F.conv2d(y, w1, b1, padding=1).relu_(), w2, b2, padding=1)
+
+    def folded(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+        """``(w1, b1, w2, b2)``: the body's 3x3 convolutions with their batch norms folded in
+        (conv2d layout); cached until one of their tensors changes."""
+        conv1, bn1, _, conv2, bn2 = self.body
+        sources = [conv1.weight, conv2.weight, *bn_tensors(bn1, bn2)]
+
+        def build() -> tuple[torch.Tensor, ...]:
+            out = []
+            for conv, bn in ((conv1, bn1), (conv2, bn2)):
+                scale, shift = eval_affine(bn, conv.bias)
+                wt = conv.weight.double() * scale[:, None, None, None]
+                out += [wt.to(device=device, dtype=dtype).contiguous(),
+                        shift.to(device=device, dtype=dtype)]  # fmt: skip
+            return tuple(out)
+
+        return self._folded.get(sources, dtype, device, build)
 
 
 def project_memory(
