@@ -68,9 +68,11 @@ class MergePlan:
         before: the (coords, timestamps) it was made from.
         frame: (N, 4) the frame's voxels; t: the frame step; bounds: (max_voxels, queue_length).
         idx: rows (before the dequeue) of the frame's voxels already in the memory; ``old``:
-            (N,) bool, which those are.
+            (N,) bool, which those are; ``old_at``, ``new_at``: the frame rows of the old
+            and of the new voxels (in order).
         keep: (M + new,) bool rows kept by the dequeue, or None (all kept).
-        rows: (N,) rows of the frame's voxels after the merge (-1: dropped at once).
+        rows: (N,) rows of the frame's voxels after the merge (-1: dropped at once);
+            ``dropped``: whether any is -1.
         coords, timestamps: the memory's after the merge.
         derived: data derived from ``coords`` and ``frame`` (:meth:`PointMemory.derived`).
     """
@@ -85,6 +87,9 @@ class MergePlan:
     rows: torch.Tensor
     coords: torch.Tensor
     timestamps: torch.Tensor
+    old_at: torch.Tensor
+    new_at: torch.Tensor
+    dropped: bool
     derived: dict[Any, Any] = field(default_factory=dict)
 
     def fits(self, memory: PointMemory, frame: torch.Tensor, t: int) -> bool:
@@ -165,16 +170,24 @@ class PointMemory:
         plan = self._plan(coords, t)
         merged = self.features
         if len(plan.idx):
+            frame_old = features.index_select(0, plan.old_at)
             if self.merge_rule == "max":
-                updated = torch.maximum(merged.index_select(0, plan.idx), features[plan.old])
+                updated = torch.maximum(merged.index_select(0, plan.idx), frame_old)
             else:  # "replace": the frame's feature wins
-                updated = features[plan.old]
+                updated = frame_old
             merged = merged.index_copy(0, plan.idx, updated)
-        merged = torch.cat([merged, features[~plan.old]], dim=0)
+        merged = torch.cat([merged, features.index_select(0, plan.new_at)], dim=0)
         self.features = merged if plan.keep is None else merged[plan.keep]
         self.coords, self.timestamps = plan.coords, plan.timestamps
         self._last_plan = plan
         return plan.rows
+
+    @property
+    def dropped_last(self) -> bool:
+        """Whether the last :meth:`merge` dropped some of its frame's voxels at once (rows
+        -1: a frame larger than the memory bound); True when unknown."""
+        plan = self._last_plan
+        return plan is None or plan.coords is not self.coords or plan.dropped
 
     def _plan(self, coords: torch.Tensor, t: int) -> MergePlan:
         """The coordinate side of :meth:`merge`; in inference (no autograd) a plan made for
@@ -201,9 +214,12 @@ class PointMemory:
             new_index = torch.full((len(ts),), -1, dtype=torch.int64, device=dev)
             new_index[keep] = torch.arange(int(keep.sum()), device=dev)
             coords_after, ts, out_rows = coords_after[keep], ts[keep], new_index[out_rows]
+        old_at = torch.nonzero(old).squeeze(1)
+        new_at = torch.nonzero(new).squeeze(1)
+        dropped = keep is not None and bool((out_rows < 0).any())
         plan = MergePlan((self.coords, self.timestamps), coords, t,
-                         (self.max_voxels, self.queue_length), rows[old], old, keep,
-                         out_rows, coords_after, ts)  # fmt: skip
+                         (self.max_voxels, self.queue_length), rows[old_at], old, keep,
+                         out_rows, coords_after, ts, old_at, new_at, dropped)  # fmt: skip
         if shared:
             _PLANS.append(plan)
         return plan

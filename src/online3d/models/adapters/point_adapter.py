@@ -256,7 +256,8 @@ class PointMemoryAdapter(nn.Module):
                                      lambda: self.block.kernel_rows(nb_coords, coords))  # fmt: skip
             agg = self.block.forward_at(memory.features.index_select(0, nb), nb_coords, coords,
                                         level.batch_size, rows=rows_at)  # fmt: skip
-            agg = torch.where((rows >= 0)[:, None], agg, torch.zeros_like(agg))
+            if memory.dropped_last:
+                agg = torch.where((rows >= 0)[:, None], agg, torch.zeros_like(agg))
             return level.replace_feature(level.features + agg)
         # the frame's own voxels are always inside their box; map them into the neighbour set
         local = torch.full((len(memory),), -1, dtype=torch.int64, device=nb.device)
