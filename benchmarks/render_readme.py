@@ -25,6 +25,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
+from render_speed import bf16_accuracy, steady_ab  # noqa: E402
 from render_training import (  # noqa: E402
     curve_det_stage2_sv6000,
     curve_det_sv,
@@ -463,6 +464,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_semseg_sv3k": curve_semseg_sv3k,
     "curve_semseg_sv120": curve_semseg_sv120,
     "rooms120_semseg": rooms120_semseg,
+    "steady_ab": steady_ab,
+    "bf16_accuracy": bf16_accuracy,
     "sensor_shift": sensor_shift,
     "curve_inst_sv": curve_inst_sv,
     "curve_inst_stage2_sv3000": curve_inst_stage2_sv3000,

@@ -1,0 +1,67 @@
+"""Renderers of the speed blocks (the steady-state A/B runs, bfloat16's accuracy check);
+registered in ``render_readme.py``."""
+
+from __future__ import annotations
+
+import statistics
+from typing import Any
+
+from render_common import RESULTS, load, pct
+
+STEADY_AB = [
+    ("d95a673", "before", 1),
+    ("9b68683", "after", 1),
+    ("d95a673", "before", 2),
+    ("9b68683", "after", 2),
+]
+"""The December 21 (evening) A/B of ``bench_steady.py``: (commit, label, run), in the order
+they ran (``benchmarks/results/steady_runs/<commit>_run<run>.json``)."""
+
+
+def _ratios(d: dict[str, Any], lo: int, hi: int) -> float:
+    """Median over keyframes ``lo``..``hi`` (1-based, inclusive) of online / SV per frame."""
+    on, sv = d["steps_ms"]["online"], d["steps_ms"]["sv"]
+    return statistics.median(a / b for a, b in list(zip(on, sv, strict=False))[lo - 1 : hi])
+
+
+def _adapters(d: dict[str, Any], model: str) -> float:
+    w = d["windows"]["180-200"]["online"]
+    return 1000 * sum(v for k, v in w.items() if k.startswith(f"{model}.adapter.") and v)
+
+
+def steady_ab() -> str:
+    lines = ["| commit | run | per-frame online / SV, median: all 200 | 1-20 | 180-200 | "
+             "window medians at 180-200: online / SV (ms) | ratio | online drift 180-200 / 1-20 "
+             "| adapters at 180-200, sem + det (ms) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for commit, label, run in STEADY_AB:
+        d = load(f"steady_runs/{commit}_run{run}.json")
+        w = d["windows"]["180-200"]
+        lines.append(
+            f"| {commit} ({label}) | {run} | {_ratios(d, 1, 200):.2f} | {_ratios(d, 1, 20):.2f} "
+            f"| {_ratios(d, 180, 200):.2f} | {1000 * w['online']['step']:.0f} / "
+            f"{1000 * w['sv']['step']:.0f} | {w['ratio']:.2f} | {d['online_drift']:.2f} "
+            f"| {_adapters(d, 'sem'):.1f} + {_adapters(d, 'det'):.1f} |"
+        )
+    return "\n".join(lines)
+
+
+BF16_ROWS = [
+    ("semseg", "mIoU", "MkNet-SV + adapters (adapters only, shipped)"),
+    ("detection", "mAP@0.25", "FCAF3D-SV + adapters (adapters only, 1,200 steps, shipped)"),
+]
+
+
+def bf16_accuracy() -> str:
+    """The shipped online models with the point adapters' bfloat16 GEMMs against the same
+    models' float32 rows of the main tables (whole streams)."""
+    lines = ["| model | metric, `1 seq` | float32 (main table) | bfloat16 GEMMs | difference |",
+             "|---|---|---:|---:|---:|"]  # fmt: skip
+    for task, metric, row in BF16_ROWS:
+        fp32 = load(f"online_{task}.json")["results"][row]["1 seq"][metric]
+        low = next(iter(load(f"bf16_{task}.json")["results"].values()))["1 seq"][metric]
+        lines.append(f"| {row} | {metric} | {pct(fp32)} | {pct(low)} "
+                     f"| {100 * (low - fp32):+.3f} |")  # fmt: skip
+    where = ", ".join(f"`{(RESULTS / f'bf16_{t}.json').relative_to(RESULTS.parent.parent)}`"
+                      for t, _, _ in BF16_ROWS)  # fmt: skip
+    return "\n".join(lines + ["", f"(%; {where})"])
