@@ -61,7 +61,7 @@ def bf16_accuracy() -> str:
         fp32 = load(f"online_{task}.json")["results"][row]["1 seq"][metric]
         low = next(iter(load(f"bf16_{task}.json")["results"].values()))["1 seq"][metric]
         lines.append(f"| {row} | {metric} | {pct(fp32)} | {pct(low)} "
-                     f"| {100 * (low - fp32):+.3f} |")  # fmt: skip
+                     f"| {100 * (low - fp32):+.4f} |")  # fmt: skip
     where = ", ".join(f"`{(RESULTS / f'bf16_{t}.json').relative_to(RESULTS.parent.parent)}`"
                       for t, _, _ in BF16_ROWS)  # fmt: skip
     return "\n".join(lines + ["", f"(%; {where})"])

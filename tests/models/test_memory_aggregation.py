@@ -32,6 +32,14 @@ def _random_block(c: int, seed: int) -> MemoryAggregation:
     return block.eval()
 
 
+def _case(c: int, n: int, side: int, seeds: tuple[int, int], every: int):
+    """A random ``c``-channel block, ``n`` sites of one stream in a ``side`` cube, random
+    features and every ``every``-th site to read at."""
+    block = _random_block(c, seed=seeds[0])
+    coords = _sites(n, 1, side, seed=seeds[1])
+    return block, coords, torch.randn(len(coords), c), torch.arange(0, len(coords), every)
+
+
 def _reference(block: MemoryAggregation, feats, coords, batch: int, at) -> torch.Tensor:
     """The block over every site (spconv path), read at the rows ``at``."""
     x, _ = make_sparse(feats, coords[:, 1:], batch=coords[:, 0], batch_size=batch)
@@ -55,10 +63,7 @@ def test_forward_at_equals_the_block_at_the_sites(batch: int) -> None:
 def test_forward_at_follows_changed_weights_and_statistics() -> None:
     """The folded weights are cached; a new state, an in-place step and new running
     statistics each rebuild them."""
-    block = _random_block(8, seed=5)
-    coords = _sites(400, 1, 10, seed=4)
-    feats = torch.randn(len(coords), 8)
-    at = torch.arange(0, len(coords), 3)
+    block, coords, feats, at = _case(8, 400, 10, seeds=(5, 4), every=3)
     with torch.no_grad():
         first = block.forward_at(feats, coords, coords[at], 1)
         block.load_state_dict(_random_block(8, seed=6).state_dict())
@@ -118,10 +123,7 @@ def test_kernel_offsets_are_built_once_per_kernel() -> None:
 def test_bf16_gemms_stay_close_to_float32() -> None:
     """With ``bf16_gemm`` the two kernel GEMMs run in bfloat16 (float32 accumulation): the
     outputs move, but by about bfloat16's rounding (2^-8) of their scale, not more."""
-    block = _random_block(16, seed=7)
-    coords = _sites(900, 1, 14, seed=8)
-    feats = torch.randn(len(coords), 16)
-    at = torch.arange(0, len(coords), 2)
+    block, coords, feats, at = _case(16, 900, 14, seeds=(7, 8), every=2)
     with torch.no_grad():
         exact = block.forward_at(feats, coords, coords[at], 1)
         block.bf16_gemm = True
