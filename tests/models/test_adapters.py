@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from online3d.geometry.camera import project_to_pixels
@@ -221,9 +222,11 @@ def test_point_adapter_zero_init_and_memory_update():
     assert not torch.allclose(y1.features, y2.features)
 
 
-def test_point_adapter_voxels_dropped_by_the_memory_bound_read_nothing():
+@pytest.mark.parametrize("inference", [False, True])
+def test_point_adapter_voxels_dropped_by_the_memory_bound_read_nothing(inference: bool):
     """A frame with more voxels than ``max_voxels``: the voxels the memory could not keep get
-    a zero aggregate (their own features back), not another voxel's memory."""
+    a zero aggregate (their own features back), not another voxel's memory; in inference
+    (no autograd: the block read at the frame's voxels) too."""
     torch.manual_seed(5)
     ad = PointMemoryAdapter(4, max_voxels=5).eval()
     torch.nn.init.ones_(ad.block.merge_bn.weight)  # a trained block: non-zero aggregates
@@ -232,7 +235,8 @@ def test_point_adapter_voxels_dropped_by_the_memory_bound_read_nothing():
     wv = torch.tensor([[i, 0, 0] for i in range(8)])
     f = torch.randn(8, 4)
     x, origin = make_sparse(f, wv)
-    y = ad(x, origin, 1, mem, 0)
+    with torch.set_grad_enabled(not inference):
+        y = ad(x, origin, 1, mem, 0)
     assert len(mem) == 5
     kept = {tuple(c) for c in mem.coords[:, 1:].tolist()}
     grid = (x.indices[:, 1:].long() + origin).tolist()

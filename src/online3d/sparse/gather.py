@@ -11,6 +11,7 @@ dilation]`` (absent neighbours zero) at the output sites only, as one (N, K) ker
 from __future__ import annotations
 
 import functools
+import os
 
 import torch
 
@@ -37,8 +38,6 @@ def cpu_bf16_matmul() -> bool:
     """Whether this CPU multiplies bfloat16 matrices natively (oneDNN with AVX512-BF16 or
     AMX), so that a bfloat16 GEMM with float32 accumulation beats float32's.
     ``ONLINE3D_FP32=1`` answers False (float32 everywhere)."""
-    import os
-
     if os.environ.get("ONLINE3D_FP32", "") not in ("", "0"):
         return False
     try:

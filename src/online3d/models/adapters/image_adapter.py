@@ -14,6 +14,8 @@ current camera, quantised to the image level's stride, max-pooled per pixel, agg
 
 from __future__ import annotations
 
+from functools import partial
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -99,15 +101,24 @@ class ImageMemoryAdapter(nn.Module):
         sources = [conv1.weight, conv2.weight, *bn_tensors(bn1, bn2)]
 
         def build() -> tuple[torch.Tensor, ...]:
-            out = []
-            for conv, bn in ((conv1, bn1), (conv2, bn2)):
-                scale, shift = eval_affine(bn, conv.bias)
-                wt = conv.weight.double() * scale[:, None, None, None]
-                out += [wt.to(device=device, dtype=dtype).contiguous(),
-                        shift.to(device=device, dtype=dtype)]  # fmt: skip
-            return tuple(out)
+            return (*_fold_conv2d(conv1.weight, bn1, conv1.bias, dtype, device),
+                    *_fold_conv2d(conv2.weight, bn2, conv2.bias, dtype, device))  # fmt: skip
 
         return self._folded.get(sources, dtype, device, build)
+
+
+def _fold_conv2d(
+    weight: torch.Tensor,
+    bn: nn.BatchNorm1d | nn.BatchNorm2d,
+    bias: torch.Tensor | None,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A conv2d weight (C_out, C_in, kh, kw) with output ``bias`` and the eval-mode batch
+    norm after it folded together: ``(weight, bias)`` in ``dtype`` on ``device``."""
+    scale, shift = eval_affine(bn, bias)
+    wt = weight.double() * scale[:, None, None, None]
+    return wt.to(device=device, dtype=dtype).contiguous(), shift.to(device=device, dtype=dtype)
 
 
 def project_memory(
@@ -133,7 +144,7 @@ def project_memory(
         pixel, -inf where none does (:func:`grid_sites` lists the touched ones).
 
     In inference the projection (which voxels land on which pixel) is computed once per
-    memory state and view (:meth:`PointMemory.cached`): the segmenter's and the detector's
+    memory state and view (:meth:`PointMemory.derived`): the segmenter's and the detector's
     levels on one stream share it.
     """
     if len(memory) == 0:
@@ -144,8 +155,8 @@ def project_memory(
     else:  # the other model's level on the same stream holds the same voxels: project once
         camera = (tuple(K.detach().flatten().tolist()), tuple(T_wc.detach().flatten().tolist()))
         key = ("projection", voxel_size, image_stride, tuple(size), camera)
-        where = memory.cached(key, lambda: _projection(memory.coords, voxel_size, K, T_wc,
-                                                       image_stride, size))  # fmt: skip
+        project = partial(_projection, memory.coords, voxel_size, K, T_wc, image_stride, size)
+        where = memory.derived(key, None, project)
     if where is None:
         return None
     rows, cell, touched = where
@@ -235,14 +246,10 @@ class MemoryTo2DAdapter(nn.Module):
         sources = [self.conv1.weight, self.conv2.weight, *bn_tensors(self.bn1, self.bn2)]
 
         def build() -> tuple[torch.Tensor, ...]:
-            out = []
-            for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2)):
-                scale, shift = eval_affine(bn, conv.bias)
-                # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
-                wt = conv.weight.double().permute(0, 3, 1, 2) * scale[:, None, None, None]
-                out += [wt.to(device=device, dtype=dtype).contiguous(),
-                        shift.to(device=device, dtype=dtype)]  # fmt: skip
-            return tuple(out)
+            # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
+            return tuple(t for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2))
+                         for t in _fold_conv2d(conv.weight.permute(0, 3, 1, 2), bn, conv.bias,
+                                               dtype, device))  # fmt: skip
 
         return self._folded.get(sources, dtype, device, build)
 

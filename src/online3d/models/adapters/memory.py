@@ -67,9 +67,9 @@ class MergePlan:
     Attributes:
         before: the (coords, timestamps) it was made from.
         frame: (N, 4) the frame's voxels; t: the frame step; bounds: (max_voxels, queue_length).
-        idx: rows (before the dequeue) of the frame's voxels already in the memory; ``old``:
-            (N,) bool, which those are; ``old_at``, ``new_at``: the frame rows of the old
-            and of the new voxels (in order).
+        idx: rows (before the dequeue) of the frame's voxels already in the memory;
+            ``old_at``, ``new_at``: the frame rows of those old and of the new voxels (in
+            order).
         keep: (M + new,) bool rows kept by the dequeue, or None (all kept).
         rows: (N,) rows of the frame's voxels after the merge (-1: dropped at once);
             ``dropped``: whether any is -1.
@@ -82,7 +82,6 @@ class MergePlan:
     t: int
     bounds: tuple[int, int]
     idx: torch.Tensor
-    old: torch.Tensor
     keep: torch.Tensor | None
     rows: torch.Tensor
     coords: torch.Tensor
@@ -200,26 +199,26 @@ class PointMemory:
                     return plan
         rows = self._rows_of(coords)
         old = rows >= 0
-        new = ~old
-        n_old, n_new = len(self), int(new.sum())
+        old_at = torch.nonzero(old).squeeze(1)
+        new_at = torch.nonzero(~old).squeeze(1)
+        idx = rows.index_select(0, old_at)
+        n_old, n_new = len(self), len(new_at)
         dev = coords.device
-        coords_after = torch.cat([self.coords, coords[new]], dim=0)
+        coords_after = torch.cat([self.coords, coords.index_select(0, new_at)], dim=0)
         ts = self.timestamps.clone()
-        ts[rows[old]] = t
+        ts[idx] = t
         ts = torch.cat([ts, torch.full((n_new,), t, dtype=torch.int64, device=dev)])
         out_rows = rows.clone()
-        out_rows[new] = torch.arange(n_old, n_old + n_new, device=dev)
+        out_rows[new_at] = torch.arange(n_old, n_old + n_new, device=dev)
         keep = self._keep(t, ts)
         if keep is not None:
             new_index = torch.full((len(ts),), -1, dtype=torch.int64, device=dev)
             new_index[keep] = torch.arange(int(keep.sum()), device=dev)
             coords_after, ts, out_rows = coords_after[keep], ts[keep], new_index[out_rows]
-        old_at = torch.nonzero(old).squeeze(1)
-        new_at = torch.nonzero(new).squeeze(1)
         dropped = keep is not None and bool((out_rows < 0).any())
         plan = MergePlan((self.coords, self.timestamps), coords, t,
-                         (self.max_voxels, self.queue_length), rows[old_at], old, keep,
-                         out_rows, coords_after, ts, old_at, new_at, dropped)  # fmt: skip
+                         (self.max_voxels, self.queue_length), idx, keep, out_rows,
+                         coords_after, ts, old_at, new_at, dropped)  # fmt: skip
         if shared:
             _PLANS.append(plan)
         return plan
@@ -263,26 +262,17 @@ class PointMemory:
         return self.derived(("neighbours", scale), coords,
                             lambda: self._neighbours(coords, scale))  # fmt: skip
 
-    def derived(self, key: Any, frame: torch.Tensor, make: Callable[[], Any]) -> Any:
-        """``make()``: data derived from the memory's voxels after the last merge and the
-        frame's voxels ``frame`` alone (a neighbour query, a kernel map), computed once per
-        merge plan, so memories that share the plan (:meth:`merge`) share it too; ``key``
-        names it (with every parameter it depends on)."""
-        plan = self._last_plan
-        if plan is None or plan.coords is not self.coords or not _same(plan.frame, frame):
-            return make()
-        if key not in plan.derived:
-            plan.derived[key] = make()
-        return plan.derived[key]
-
-    def cached(self, key: Any, make: Callable[[], Any]) -> Any:
-        """``make()``: data derived from the memory's voxels alone (their projection into a
-        view), computed once per merge plan like :meth:`derived`; ``key`` names it with every
-        parameter it depends on."""
+    def derived(self, key: Any, frame: torch.Tensor | None, make: Callable[[], Any]) -> Any:
+        """``make()``: data derived from the memory's voxels after the last merge and, unless
+        ``frame`` is None, the frame's voxels ``frame`` (a neighbour query, a kernel map; with
+        None, e.g. the memory's projection into a view), computed once per merge plan, so
+        memories that share the plan (:meth:`merge`) share it too; ``key`` names it (with
+        every parameter it depends on)."""
         plan = self._last_plan
         if plan is None or plan.coords is not self.coords:
             return make()
-        key = ("memory", key)
+        if frame is not None and not _same(plan.frame, frame):
+            return make()
         if key not in plan.derived:
             plan.derived[key] = make()
         return plan.derived[key]
