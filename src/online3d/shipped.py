@@ -38,7 +38,7 @@ class ShippedModel:
 
 SHIPPED: tuple[ShippedModel, ...] = (
     ShippedModel(
-        "semantic", "semseg", "semseg_synth_online_adapters_sv3k", "MkNet-SV",
+        "semantic", "semseg", "semseg_synth_online_adapters_sv120ft", "MkNet-SV",
         "per-point labels (ScanNet's 20 classes): MkNet-SV + memory-based adapters",
     ),
     ShippedModel(

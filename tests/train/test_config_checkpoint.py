@@ -86,7 +86,7 @@ def test_sv_checkpoint_loads_into_online_model_after_move(tmp_path):
         resolve_run(tmp_path)
     with pytest.raises(CheckpointError, match="no such file or folder"):
         resolve_run(tmp_path / "gone")
-    assert resolve_run("semantic").name == "semseg_synth_online_adapters_sv3k"  # a shipped name
+    assert resolve_run("semantic").name == "semseg_synth_online_adapters_sv120ft"  # a shipped name
 
 
 def test_export_halves_weights_and_keeps_outputs(tmp_path):
