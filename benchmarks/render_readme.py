@@ -29,6 +29,8 @@ from render_speed import bf16_accuracy, steady_ab  # noqa: E402
 from render_training import (  # noqa: E402
     curve_det_stage2_sv6000,
     curve_det_sv,
+    curve_det_sv120,
+    curve_det_sv120ft,
     curve_detection,
     curve_inst_stage2_sv3000,
     curve_inst_sv,
@@ -321,6 +323,10 @@ def previous_semseg_sv2000() -> str:
     return _online_table("previous/online_semseg_sv2000.json", None, "mIoU", "mAcc")
 
 
+def previous_semseg_sv3k() -> str:
+    return _online_table("previous/online_semseg_sv3k.json", None, "mIoU", "mAcc")
+
+
 def oracle_detection() -> str:
     """The ground-truth oracle rows of the detection benchmark."""
     d = load("oracle_detection.json")
@@ -461,8 +467,11 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_semseg_sv": curve_semseg_sv,
     "previous_detection_sv1500": previous_detection_sv1500,
     "previous_semseg_sv2000": previous_semseg_sv2000,
+    "previous_semseg_sv3k": previous_semseg_sv3k,
     "curve_semseg_sv3k": curve_semseg_sv3k,
     "curve_semseg_sv120": curve_semseg_sv120,
+    "curve_det_sv120": curve_det_sv120,
+    "curve_det_sv120ft": curve_det_sv120ft,
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
     "bf16_accuracy": bf16_accuracy,

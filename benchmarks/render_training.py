@@ -50,6 +50,14 @@ def curve_semseg_sv120() -> str:
     return _sv_curve("curve_semseg_sv120.json", ("mIoU",))
 
 
+def curve_det_sv120() -> str:
+    return _sv_curve("curve_det_sv120.json", ("mAP@0.25", "mAP@0.5"))
+
+
+def curve_det_sv120ft() -> str:
+    return _sv_curve("curve_det_sv120ft.json", ("mAP@0.25", "mAP@0.5"))
+
+
 def _curve(path: str, metric: str) -> str:
     d = load(path)
     cols = d["protocol"]["columns"]
@@ -78,7 +86,8 @@ def _by_run(path: str, metric: str, column: str = "1 seq") -> dict[tuple[str, st
 
 
 SENSOR_TABLES = (
-    ("semantics", "mIoU", ("online_semseg.json", "sensor_finetune_semseg_kinect.json"),
+    ("semantics", "mIoU", ("previous/online_semseg_sv3k.json", "online_semseg.json",
+                           "sensor_finetune_semseg_kinect.json"),
      ("sensor_stereo_semseg.json", "sensor_finetune_semseg_stereo.json")),
     ("detection", "mAP@0.25", ("online_detection.json",), ("sensor_stereo_detection.json",)),
 )  # fmt: skip
