@@ -46,7 +46,7 @@ SHIPPED: tuple[ShippedModel, ...] = (
         "3D boxes (ScanNet's 18 object classes): FCAF3D-SV + memory-based adapters",
     ),
     ShippedModel(
-        "instance", "instance", "inst_synth_online_adapters", "TD3D-SV",
+        "instance", "instance", "inst_synth_online_adapters_sv3000", "TD3D-SV",
         "3D instance masks and boxes (18 classes): TD3D-SV + memory-based adapters",
     ),
 )  # fmt: skip
