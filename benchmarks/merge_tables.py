@@ -10,7 +10,7 @@ separate ``--out`` files side by side instead (``--threads 1`` each on two cores
 Every part must share the table's protocol (task, scenes, points, columns; checked by the same
 rule as ``--append``); each row keeps the provenance its own run recorded. A part's row with
 the name of a row already in the table replaces it. The table text and the PNGs are redrawn.
-Semantic and detection tables.
+Semantic, detection and instance tables.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from online3d.eval.detection_benchmark import (  # noqa: E402
     format_detection_benchmark,
     plot_result,
 )
+from online3d.eval.instance_benchmark import format_instance_benchmark  # noqa: E402
 
 
 def ordered(result: dict, order: list[str]) -> dict:
@@ -55,8 +56,9 @@ def main() -> int:
     path = args.into.with_suffix(".json")
     result = json.loads(path.read_text())
     task = result.get("task")
-    if task not in ("semseg", "detection"):
-        raise SystemExit(f"{path}: only semantic and detection tables, got task {task!r}")
+    if task not in ("semseg", "detection", "instance"):
+        raise SystemExit(f"{path}: only semantic, detection and instance tables, got task "
+                         f"{task!r}")  # fmt: skip
     for part in args.part:
         part_path = part.with_suffix(".json")
         result = merge_results(result, json.loads(part_path.read_text()), str(part_path))
@@ -64,10 +66,14 @@ def main() -> int:
     if task == "semseg":
         result["table"] = format_benchmark(result)
         plots = {"mIoU": args.into.with_suffix(".png")}
-    else:
+    elif task == "detection":
         result["table"] = format_detection_benchmark(result)
         plots = {"mAP@0.25": args.into.with_suffix(".png"),
                  "mAP@0.5": args.into.with_name(args.into.name + "_map50.png")}  # fmt: skip
+    else:
+        result["table"] = format_instance_benchmark(result)
+        plots = {"AP@0.25": args.into.with_suffix(".png"),
+                 "AP@0.5": args.into.with_name(args.into.name + "_ap50.png")}  # fmt: skip
     save_result(args.into, result)
     for key, png in plots.items():
         plot_result(result, key, png)

@@ -29,6 +29,7 @@ from render_speed import bf16_accuracy, steady_ab  # noqa: E402
 from render_training import (  # noqa: E402
     curve_det_stage2_sv6000,
     curve_det_sv,
+    curve_det_sv30ft,
     curve_det_sv120,
     curve_det_sv120ft,
     curve_detection,
@@ -161,6 +162,10 @@ def memory(path: str = "bench_memory.json") -> str:
 
 def online_instance() -> str:
     return _online_table("online_instance.json", None, "AP@0.25", "AP@0.5")
+
+
+def previous_instance_sv1000() -> str:
+    return _online_table("previous/online_instance_sv1000.json", None, "AP@0.25", "AP@0.5")
 
 
 def latency_instance() -> str:
@@ -472,6 +477,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_semseg_sv120": curve_semseg_sv120,
     "curve_det_sv120": curve_det_sv120,
     "curve_det_sv120ft": curve_det_sv120ft,
+    "curve_det_sv30ft": curve_det_sv30ft,
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
     "bf16_accuracy": bf16_accuracy,
@@ -502,6 +508,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "online_semseg": online_semseg,
     "online_detection": online_detection,
     "online_instance": online_instance,
+    "previous_instance_sv1000": previous_instance_sv1000,
     "latency_instance": latency_instance,
     "sv_semseg": sv_semseg,
     "sv_detection": sv_detection,

@@ -58,6 +58,10 @@ def curve_det_sv120ft() -> str:
     return _sv_curve("curve_det_sv120ft.json", ("mAP@0.25", "mAP@0.5"))
 
 
+def curve_det_sv30ft() -> str:
+    return _sv_curve("curve_det_sv30ft.json", ("mAP@0.25", "mAP@0.5"))
+
+
 def _curve(path: str, metric: str) -> str:
     d = load(path)
     cols = d["protocol"]["columns"]
