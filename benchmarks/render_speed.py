@@ -46,22 +46,39 @@ def steady_ab() -> str:
     return "\n".join(lines)
 
 
-BF16_ROWS = [
-    ("semseg", "mIoU", "MkNet-SV + adapters (adapters only, shipped)"),
-    ("detection", "mAP@0.25", "FCAF3D-SV + adapters (adapters only, 1,200 steps, shipped)"),
-]
+BF16_ROWS = [("semseg", "mIoU"), ("detection", "mAP@0.25")]
+
+
+def _weights(method: dict) -> list[str]:
+    """The SHA-256 of every weights file a benchmark row was measured with."""
+    return sorted({h for r in method["provenance"]["runs"].values() for h in r["weights"].values()})
+
+
+def _fp32_row(task: str, weights: list[str]) -> tuple[str, str, dict]:
+    """(file, row name, results) of the float32 row with these weights: the main table's, or
+    an earlier table's once the model is no longer shipped."""
+    files = [f"online_{task}.json"] + sorted(
+        str(p.relative_to(RESULTS)) for p in (RESULTS / "previous").glob(f"online_{task}_*.json"))
+    for f in files:
+        d = load(f)
+        for m in d["methods"]:
+            if _weights(m) == weights:
+                return f, m["name"], d["results"][m["name"]]
+    raise SystemExit(f"bf16_{task}.json: no float32 row with weights {weights} in {files}")
 
 
 def bf16_accuracy() -> str:
-    """The shipped online models with the point adapters' bfloat16 GEMMs against the same
-    models' float32 rows of the main tables (whole streams)."""
-    lines = ["| model | metric, `1 seq` | float32 (main table) | bfloat16 GEMMs | difference |",
+    """The shipped online models with the point adapters' bfloat16 GEMMs against the float32
+    rows of the same weights (whole streams)."""
+    lines = ["| model | metric, `1 seq` | float32 | bfloat16 GEMMs | difference |",
              "|---|---|---:|---:|---:|"]  # fmt: skip
-    for task, metric, row in BF16_ROWS:
-        fp32 = load(f"online_{task}.json")["results"][row]["1 seq"][metric]
-        low = next(iter(load(f"bf16_{task}.json")["results"].values()))["1 seq"][metric]
-        lines.append(f"| {row} | {metric} | {pct(fp32)} | {pct(low)} "
+    for task, metric in BF16_ROWS:
+        bf16 = load(f"bf16_{task}.json")
+        f, row, res = _fp32_row(task, _weights(bf16["methods"][0]))
+        fp32 = res["1 seq"][metric]
+        low = next(iter(bf16["results"].values()))["1 seq"][metric]
+        lines.append(f"| {row} (`{f}`) | {metric} | {pct(fp32)} | {pct(low)} "
                      f"| {100 * (low - fp32):+.4f} |")  # fmt: skip
     where = ", ".join(f"`{(RESULTS / f'bf16_{t}.json').relative_to(RESULTS.parent.parent)}`"
-                      for t, _, _ in BF16_ROWS)  # fmt: skip
+                      for t, _ in BF16_ROWS)  # fmt: skip
     return "\n".join(lines + ["", f"(%; {where})"])
