@@ -49,20 +49,18 @@ def steady_ab() -> str:
 BF16_ROWS = [("semseg", "mIoU"), ("detection", "mAP@0.25")]
 
 
-def _weights(method: dict) -> list[str]:
-    """The SHA-256 of every weights file a benchmark row was measured with."""
-    return sorted({h for r in method["provenance"]["runs"].values() for h in r["weights"].values()})
+def _fp32_row(task: str, low: dict) -> tuple[str, str, dict]:
+    """(file, row name, results) of the float32 row with the weights of the row ``low``: the
+    main table's, or an earlier table's once the model is no longer shipped."""
+    from online3d.shipped_info import row_weights  # the package, as render_readme.main finds it
 
-
-def _fp32_row(task: str, weights: list[str]) -> tuple[str, str, dict]:
-    """(file, row name, results) of the float32 row with these weights: the main table's, or
-    an earlier table's once the model is no longer shipped."""
+    weights = row_weights(low)
     files = [f"online_{task}.json"] + sorted(
         str(p.relative_to(RESULTS)) for p in (RESULTS / "previous").glob(f"online_{task}_*.json"))
     for f in files:
         d = load(f)
         for m in d["methods"]:
-            if _weights(m) == weights:
+            if row_weights(m) == weights:
                 return f, m["name"], d["results"][m["name"]]
     raise SystemExit(f"bf16_{task}.json: no float32 row with weights {weights} in {files}")
 
@@ -74,7 +72,7 @@ def bf16_accuracy() -> str:
              "|---|---|---:|---:|---:|"]  # fmt: skip
     for task, metric in BF16_ROWS:
         bf16 = load(f"bf16_{task}.json")
-        f, row, res = _fp32_row(task, _weights(bf16["methods"][0]))
+        f, row, res = _fp32_row(task, bf16["methods"][0])
         fp32 = res["1 seq"][metric]
         low = next(iter(bf16["results"].values()))["1 seq"][metric]
         lines.append(f"| {row} (`{f}`) | {metric} | {pct(fp32)} | {pct(low)} "

@@ -24,14 +24,19 @@ METRICS = {"semseg": ("mIoU", "mAcc"), "detection": ("mAP@0.25", "mAP@0.5"),
 BENCHMARKS_NAME = "benchmarks.json"
 
 
+def row_weights(method: dict[str, Any]) -> list[str]:
+    """The SHA-256 of every weights file a benchmark row (an entry of a table's ``methods``)
+    was measured with, sorted."""
+    return sorted({h for r in method["provenance"]["runs"].values() for h in r["weights"].values()})
+
+
 def summarize(tables: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """The packaged summary of the main benchmark tables (``{task: table JSON}``)."""
     out: dict[str, Any] = {"schema_version": 1, "tasks": {}}
     for task, d in tables.items():
         rows = []
         for m in d["methods"]:
-            hashes = sorted({h for r in m["provenance"]["runs"].values()
-                             for h in r["weights"].values()})  # fmt: skip
+            hashes = row_weights(m)
             res = d["results"][m["name"]]
             rows.append({
                 "name": m["name"], "kind": m["kind"], "weights": hashes,
