@@ -42,7 +42,7 @@ SHIPPED: tuple[ShippedModel, ...] = (
         "per-point labels (ScanNet's 20 classes): MkNet-SV + memory-based adapters",
     ),
     ShippedModel(
-        "detection", "detection", "det_synth_online_adapters_sv6000_curve", "FCAF3D-SV",
+        "detection", "detection", "det_synth_online_adapters_sv30ft_seed1", "FCAF3D-SV",
         "3D boxes (ScanNet's 18 object classes): FCAF3D-SV + memory-based adapters",
     ),
     ShippedModel(
