@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 
 import pytest
@@ -11,6 +12,18 @@ from online3d.data.frame import Frame
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.models.heads.fcaf3d import candidate_scores
 from online3d.models.perception.detector import Detector
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Disk caches (reconstructed scenes) go to a temporary folder, never the user's home."""
+    old = os.environ.get("ONLINE3D_CACHE")
+    os.environ["ONLINE3D_CACHE"] = str(tmp_path_factory.mktemp("online3d-cache"))
+    yield
+    if old is None:
+        os.environ.pop("ONLINE3D_CACHE", None)
+    else:
+        os.environ["ONLINE3D_CACHE"] = old
 
 
 def kth_candidate_score(detector: Detector, frame: Frame, pre: PreprocessConfig,

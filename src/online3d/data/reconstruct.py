@@ -6,11 +6,21 @@ are the unshaded albedo and it has no sensor noise, so a model trained on it doe
 sequence's back-projected points. This module builds the reconstructed version through the one
 preprocessing path (:func:`~online3d.data.preprocess.preprocess_frame`), thinned to one point
 per voxel.
+
+Reconstructing a scene reads and back-projects every frame (seconds per scene), so
+:func:`offline_training_scenes` keeps each result in a disk cache (``$ONLINE3D_CACHE``, default
+``~/.cache/online3d``; ``ONLINE3D_CACHE=off`` disables it) keyed by the scene folder, the size
+and modification time of every file in it, and the reconstruction settings: an edited scene or
+another setting is reconstructed again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +111,93 @@ def reconstruct_scene(
     )
 
 
+CACHE_VERSION = 1
+_FIELDS = ("points", "colors", "semantic", "instance", "boxes", "box_classes", "box_instances")
+
+
+def cache_dir() -> Path | None:
+    """The reconstruction cache folder (``$ONLINE3D_CACHE`` or ``~/.cache/online3d``, plus
+    ``reconstructed/``), or None where ``ONLINE3D_CACHE`` is ``off``."""
+    env = os.environ.get("ONLINE3D_CACHE", "")
+    if env.lower() in ("off", "0", "none"):
+        return None
+    root = Path(env).expanduser() if env else Path.home() / ".cache" / "online3d"
+    return root / "reconstructed"
+
+
+def reconstruction_key(
+    scene_dir: str | Path,
+    config: PreprocessConfig,
+    voxel: float,
+    keyframe_interval: int,
+    label_map: str | None,
+) -> str:
+    """SHA-256 (hex) naming one scene's reconstruction: the resolved scene folder, the relative
+    path, size and modification time (ns) of every file under it, and the settings."""
+    scene_dir = Path(scene_dir).resolve()
+    files = sorted(p for p in scene_dir.rglob("*") if p.is_file())
+    stamps = [(str(p.relative_to(scene_dir)), st.st_size, st.st_mtime_ns)
+              for p, st in ((p, p.stat()) for p in files)]  # fmt: skip
+    spec = {
+        "version": CACHE_VERSION,
+        "scene": str(scene_dir),
+        "files": stamps,
+        "config": dataclasses.asdict(dataclasses.replace(config, image_size=None)),
+        "voxel": float(voxel),
+        "keyframe_interval": int(keyframe_interval),
+        "label_map": None if label_map is None else str(Path(label_map).resolve()),
+    }
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _load_cached(path: Path, name: str) -> SceneGroundTruth | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return SceneGroundTruth(name=name, **{f: z[f] for f in _FIELDS})
+    except (OSError, KeyError, ValueError):  # unreadable or partial: reconstruct again
+        return None
+
+
+def _save_cached(path: Path, gt: SceneGroundTruth) -> None:
+    """Write atomically (a temporary file renamed into place): a reader or a second process
+    never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **{k: getattr(gt, k) for k in _FIELDS})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def cached_reconstruction(
+    scene_dir: str | Path,
+    config: PreprocessConfig,
+    voxel: float = 0.02,
+    keyframe_interval: int = 1,
+    label_map: str | None = None,
+    cache: Path | None = None,
+) -> SceneGroundTruth:
+    """:func:`reconstruct_scene`, read from ``cache`` (a folder) where an identical
+    reconstruction was kept, else computed and kept there; ``cache`` None: always computed."""
+    if cache is None:
+        return reconstruct_scene(scene_dir, config, voxel, keyframe_interval, label_map)
+    key = reconstruction_key(scene_dir, config, voxel, keyframe_interval, label_map)
+    path = Path(cache) / f"{Path(scene_dir).name}-{key[:24]}.npz"
+    if path.is_file():
+        gt = _load_cached(path, Path(scene_dir).name)
+        if gt is not None:
+            return gt
+    gt = reconstruct_scene(scene_dir, config, voxel, keyframe_interval, label_map)
+    try:
+        _save_cached(path, gt)
+    except OSError:  # a read-only or full cache folder costs time, never the result
+        pass
+    return gt
+
+
 def offline_training_scenes(
     scene_dirs: list[Path],
     source: str,
@@ -109,6 +206,8 @@ def offline_training_scenes(
     keyframe_interval: int = 1,
     label_map: str | None = None,
     progress: bool = True,
+    cache: Path | None | str = "default",
+    start: int = 0,
 ) -> list[SceneGroundTruth]:
     """The clouds an offline (stage 0) model trains on, one per scene.
 
@@ -117,16 +216,25 @@ def offline_training_scenes(
         source: "reconstructed" (:func:`reconstruct_scene`) or "mesh" (the GT scene cloud).
         config, voxel, keyframe_interval, label_map: as :func:`reconstruct_scene`.
         progress: show a progress bar.
+        cache: reconstruction cache folder; "default": :func:`cache_dir`; None: no cache.
+        start: begin at this scene and wrap around (the result keeps ``scene_dirs``' order).
+            Training ranks start at ``rank * len / world``: each reconstructs its share and
+            then reads the others' from the cache, so ``world`` processes share the work.
 
     Raises:
         ValueError: an unknown ``source``.
     """
     if source not in ("reconstructed", "mesh"):
         raise ValueError(f"data.offline_source {source!r}: use 'reconstructed' or 'mesh'")
-    out = []
-    for d in tqdm(scene_dirs, desc=f"{source} scenes", disable=not progress):
+    folder = cache_dir() if cache == "default" else cache
+    assert folder is None or isinstance(folder, Path)
+    n = len(scene_dirs)
+    order = [(start + i) % n for i in range(n)] if n else []
+    out: list[SceneGroundTruth | None] = [None] * n
+    for i in tqdm(order, desc=f"{source} scenes", disable=not progress):
+        d = scene_dirs[i]
         if source == "mesh":
-            out.append(load_scene_ground_truth(d, label_map))
+            out[i] = load_scene_ground_truth(d, label_map)
         else:
-            out.append(reconstruct_scene(d, config, voxel, keyframe_interval, label_map))
-    return out
+            out[i] = cached_reconstruction(d, config, voxel, keyframe_interval, label_map, folder)
+    return [g for g in out if g is not None]

@@ -226,7 +226,7 @@ def train_detection(
     if tc.stage == 0:
         gts = offline_training_scenes(
             scenes, dc.offline_source, dc.test, dc.offline_voxel, dc.keyframe_interval,
-            dc.label_map, progress,
+            dc.label_map, progress, start=ctx.rank * len(scenes) // ctx.world,
         )  # fmt: skip
         gt_boxes = [
             SceneBoxes(g.boxes.astype(np.float32), g.box_classes.astype(np.int64),

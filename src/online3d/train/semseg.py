@@ -159,7 +159,7 @@ def train_semseg(
     if tc.stage == 0:
         scene_sets = offline_training_scenes(
             frames_scenes, dc.offline_source, dc.test, dc.offline_voxel, dc.keyframe_interval,
-            dc.label_map, progress,
+            dc.label_map, progress, start=ctx.rank * len(frames_scenes) // ctx.world,
         )  # fmt: skip
 
         def main_load(step: int, micro: int) -> Any:
