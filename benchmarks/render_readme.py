@@ -328,6 +328,10 @@ def previous_semseg_sv2000() -> str:
     return _online_table("previous/online_semseg_sv2000.json", None, "mIoU", "mAcc")
 
 
+def previous_detection_sv6000() -> str:
+    return _online_table("previous/online_detection_sv6000.json", None, "mAP@0.25", "mAP@0.5")
+
+
 def previous_semseg_sv3k() -> str:
     return _online_table("previous/online_semseg_sv3k.json", None, "mIoU", "mAcc")
 
@@ -473,6 +477,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "previous_detection_sv1500": previous_detection_sv1500,
     "previous_semseg_sv2000": previous_semseg_sv2000,
     "previous_semseg_sv3k": previous_semseg_sv3k,
+    "previous_detection_sv6000": previous_detection_sv6000,
     "curve_semseg_sv3k": curve_semseg_sv3k,
     "curve_semseg_sv120": curve_semseg_sv120,
     "curve_det_sv120": curve_det_sv120,

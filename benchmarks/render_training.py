@@ -93,7 +93,8 @@ SENSOR_TABLES = (
     ("semantics", "mIoU", ("previous/online_semseg_sv3k.json", "online_semseg.json",
                            "sensor_finetune_semseg_kinect.json"),
      ("sensor_stereo_semseg.json", "sensor_finetune_semseg_stereo.json")),
-    ("detection", "mAP@0.25", ("online_detection.json",), ("sensor_stereo_detection.json",)),
+    ("detection", "mAP@0.25", ("previous/online_detection_sv6000.json", "online_detection.json"),
+     ("sensor_stereo_detection.json",)),
 )  # fmt: skip
 
 
