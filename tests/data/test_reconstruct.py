@@ -99,9 +99,10 @@ def test_reconstruction_cache_hits_and_invalidates(tmp_path, monkeypatch):
     frame = sorted(p for p in scenes[1].rglob("*") if p.is_file())[0]
     os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
     (bad,) = [p for p in cache.glob(f"{scenes[2].name}-*.npz")]
-    bad.write_bytes(b"not a zip")
+    bad.write_bytes(bad.read_bytes()[:200])  # a zip cut short
     calls.clear()
-    got = offline_training_scenes(scenes, "reconstructed", cfg, progress=False, cache=cache)
+    got = offline_training_scenes(scenes, "reconstructed", cfg, progress=False,
+                                  cache=str(cache))  # fmt: skip
     assert calls == [scenes[1].name, scenes[2].name]
     assert all(_same(g, f) for g, f in zip(got, fresh, strict=True))
     assert not list(cache.glob("*.tmp"))

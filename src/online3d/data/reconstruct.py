@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -154,7 +155,7 @@ def _load_cached(path: Path, name: str) -> SceneGroundTruth | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             return SceneGroundTruth(name=name, **{f: z[f] for f in _FIELDS})
-    except (OSError, KeyError, ValueError):  # unreadable or partial: reconstruct again
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile):  # damaged: redo
         return None
 
 
@@ -226,8 +227,7 @@ def offline_training_scenes(
     """
     if source not in ("reconstructed", "mesh"):
         raise ValueError(f"data.offline_source {source!r}: use 'reconstructed' or 'mesh'")
-    folder = cache_dir() if cache == "default" else cache
-    assert folder is None or isinstance(folder, Path)
+    folder = cache_dir() if cache == "default" else None if cache is None else Path(cache)
     n = len(scene_dirs)
     order = [(start + i) % n for i in range(n)] if n else []
     out: list[SceneGroundTruth | None] = [None] * n
