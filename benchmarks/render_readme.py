@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
 from render_speed import bf16_accuracy, steady_ab  # noqa: E402
 from render_training import (  # noqa: E402
+    curve_det_offline120,
     curve_det_stage2_sv6000,
     curve_det_sv,
     curve_det_sv30ft,
@@ -36,6 +37,7 @@ from render_training import (  # noqa: E402
     curve_inst_stage2_sv3000,
     curve_inst_sv,
     curve_semseg,
+    curve_semseg_offline120,
     curve_semseg_stage2_sv3k,
     curve_semseg_sv,
     curve_semseg_sv3k,
@@ -483,6 +485,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_det_sv120": curve_det_sv120,
     "curve_det_sv120ft": curve_det_sv120ft,
     "curve_det_sv30ft": curve_det_sv30ft,
+    "curve_semseg_offline120": curve_semseg_offline120,
+    "curve_det_offline120": curve_det_offline120,
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
     "bf16_accuracy": bf16_accuracy,

@@ -62,6 +62,14 @@ def curve_det_sv30ft() -> str:
     return _sv_curve("curve_det_sv30ft.json", ("mAP@0.25", "mAP@0.5"))
 
 
+def curve_semseg_offline120() -> str:
+    return _sv_curve("curve_semseg_offline120.json", ("mIoU",))
+
+
+def curve_det_offline120() -> str:
+    return _sv_curve("curve_det_offline120.json", ("mAP@0.25", "mAP@0.5"))
+
+
 def _curve(path: str, metric: str) -> str:
     d = load(path)
     cols = d["protocol"]["columns"]
