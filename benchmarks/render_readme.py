@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
 from render_speed import bf16_accuracy, steady_ab  # noqa: E402
 from render_training import (  # noqa: E402
+    ablations_sv120ft,
     curve_det_offline120,
     curve_det_stage2_sv6000,
     curve_det_sv,
@@ -487,6 +488,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "curve_det_sv30ft": curve_det_sv30ft,
     "curve_semseg_offline120": curve_semseg_offline120,
     "curve_det_offline120": curve_det_offline120,
+    "ablations_sv120ft": ablations_sv120ft,
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
     "bf16_accuracy": bf16_accuracy,

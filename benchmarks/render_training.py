@@ -190,3 +190,26 @@ def rooms120_semseg() -> str:
 
 def curve_inst_stage2_sv3000() -> str:
     return _curve("curve_inst_stage2_sv3000.json", "AP@0.25")
+
+
+ABLATION_REFERENCE = "MkNet-SV + adapters (adapters only, shipped)"
+
+
+def ablations_sv120ft() -> str:
+    """The module ablations on the shipped segmenter's MkNet-SV (``ablations_sv120ft_semseg.json``)
+    beside the main table's single-view, shipped and seed-1 rows on the same columns, with each
+    row's change from the shipped model (all adapters, seed 0)."""
+    abl = load("ablations_sv120ft_semseg.json")
+    main = load("online_semseg.json")
+    cols = abl["columns"]
+    ref = main["results"][ABLATION_REFERENCE]
+    rows = [(m["name"], main["results"][m["name"]]) for m in main["methods"]
+            if m["kind"] != "offline"] + [(m["name"], abl["results"][m["name"]])
+                                         for m in abl["methods"]]  # fmt: skip
+    lines = ["| model | " + " | ".join(f"mIoU `{c}`" for c in cols) + " | change from shipped |",
+             "|---|" + "---:|" * (len(cols) + 1)]  # fmt: skip
+    for name, r in rows:
+        change = ", ".join(f"{100 * (r[c]['mIoU'] - ref[c]['mIoU']):+.1f}" for c in cols)
+        lines.append(f"| {name} | " + " | ".join(pct(r[c]["mIoU"]) for c in cols) +
+                     f" | {change} |")  # fmt: skip
+    return "\n".join(lines)
