@@ -23,12 +23,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+from online3d.eval import detection_benchmark, instance_benchmark  # noqa: E402
 from online3d.eval.benchmark import format_benchmark, merge_results, save_result  # noqa: E402
-from online3d.eval.detection_benchmark import (  # noqa: E402
-    format_detection_benchmark,
-    plot_result,
-)
+from online3d.eval.detection_benchmark import format_detection_benchmark, plot_metrics  # noqa: E402
 from online3d.eval.instance_benchmark import format_instance_benchmark  # noqa: E402
+
+# task -> (table text, {metric: PNG name tag}), the files `online3d benchmark` writes
+TABLES = {
+    "semseg": (format_benchmark, {"mIoU": ""}),
+    "detection": (format_detection_benchmark, detection_benchmark.PLOTS),
+    "instance": (format_instance_benchmark, instance_benchmark.PLOTS),
+}
 
 
 def ordered(result: dict, order: list[str]) -> dict:
@@ -56,29 +61,19 @@ def main() -> int:
     path = args.into.with_suffix(".json")
     result = json.loads(path.read_text())
     task = result.get("task")
-    if task not in ("semseg", "detection", "instance"):
+    if task not in TABLES:
         raise SystemExit(f"{path}: only semantic, detection and instance tables, got task "
                          f"{task!r}")  # fmt: skip
     for part in args.part:
         part_path = part.with_suffix(".json")
         result = merge_results(result, json.loads(part_path.read_text()), str(part_path))
     result = ordered(result, args.order)
-    if task == "semseg":
-        result["table"] = format_benchmark(result)
-        plots = {"mIoU": args.into.with_suffix(".png")}
-    elif task == "detection":
-        result["table"] = format_detection_benchmark(result)
-        plots = {"mAP@0.25": args.into.with_suffix(".png"),
-                 "mAP@0.5": args.into.with_name(args.into.name + "_map50.png")}  # fmt: skip
-    else:
-        result["table"] = format_instance_benchmark(result)
-        plots = {"AP@0.25": args.into.with_suffix(".png"),
-                 "AP@0.5": args.into.with_name(args.into.name + "_ap50.png")}  # fmt: skip
+    table_of, plots = TABLES[task]
+    result["table"] = table_of(result)
     save_result(args.into, result)
-    for key, png in plots.items():
-        plot_result(result, key, png)
+    pngs = plot_metrics(result, args.into, plots)
     print(result["table"])
-    print(f"wrote {path} and {', '.join(str(p) for p in plots.values())}")
+    print(f"wrote {path} and {', '.join(str(p) for p in pngs)}")
     return 0
 
 

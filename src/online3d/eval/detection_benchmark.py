@@ -209,6 +209,20 @@ def save_json_result(
     return result
 
 
+PLOTS = {"mAP@0.25": "", "mAP@0.5": "_map50"}  # metric -> PNG name tag beside the table
+
+
+def plot_metrics(result: dict[str, Any], out: Path, plots: dict[str, str]) -> list[Path]:
+    """A PNG per metric beside the table ``out`` (a path without suffix): tag "" is
+    ``<out>.png``, any other ``<out><tag>.png``. Returns the paths, in ``plots``' order."""
+    paths = []
+    for key, tag in plots.items():
+        path = out.with_suffix(".png") if not tag else out.with_name(out.name + tag + ".png")
+        plot_result(result, key, path)
+        paths.append(path)
+    return paths
+
+
 def plot_result(result: dict[str, Any], key: str, path: Path) -> None:
     """One benchmark metric as a PNG (a line per method over the columns)."""
     from online3d.viz.plots import plot_benchmark
@@ -239,9 +253,6 @@ def run_detection_benchmark_command(args: Any) -> int:
     result = save_json_result(
         out, json_safe(result), earlier, digest, args.append, format_detection_benchmark
     )
-    png25 = out.with_suffix(".png")
-    png50 = out.with_name(out.name + "_map50.png")
-    plot_result(result, "mAP@0.25", png25)
-    plot_result(result, "mAP@0.5", png50)
+    png25, png50 = plot_metrics(result, out, PLOTS)
     print(f"wrote {out.with_suffix('.json')}, {png25} and {png50}")
     return 0

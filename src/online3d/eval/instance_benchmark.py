@@ -32,7 +32,7 @@ from online3d.eval.benchmark import (
     select_settings,
     task_protocol,
 )
-from online3d.eval.detection_benchmark import format_pair_table, plot_result, save_json_result
+from online3d.eval.detection_benchmark import format_pair_table, plot_metrics, save_json_result
 from online3d.eval.detection_eval import json_safe
 from online3d.eval.instance import InstanceEvaluator
 from online3d.eval.instance_eval import (
@@ -133,6 +133,9 @@ def run_instance_benchmark(
     }
 
 
+PLOTS = {"AP@0.25": "", "AP@0.5": "_ap50"}  # metric -> PNG name tag beside the table
+
+
 def format_instance_benchmark(result: dict[str, Any]) -> str:
     """Plain-text table: one row per method, ``AP@0.25 / AP@0.5`` (%) per setting (the
     paper's Table 3 figures for instances)."""
@@ -155,9 +158,6 @@ def run_instance_benchmark_command(args: Any) -> int:
     result = save_json_result(
         out, json_safe(result), earlier, digest, args.append, format_instance_benchmark
     )
-    png25 = out.with_suffix(".png")
-    png50 = out.with_name(out.name + "_ap50.png")
-    plot_result(result, "AP@0.25", png25)
-    plot_result(result, "AP@0.5", png50)
+    png25, png50 = plot_metrics(result, out, PLOTS)
     print(f"wrote {out.with_suffix('.json')}, {png25} and {png50}")
     return 0
