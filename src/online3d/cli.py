@@ -12,6 +12,7 @@ import os
 import sys
 from typing import Any
 
+from online3d.allocator import tune_allocator
 from online3d.cli_parser import build_parser, unknown_flag
 
 
@@ -24,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown flag {typo}")
     args = parser.parse_args(argv)
     check_device(getattr(args, "device", None))
+    tune_allocator()  # every command allocates per-frame buffers (online3d.allocator)
     # recorded in benchmark provenance: the command as the user typed it
     args.command_line = ["online3d", *(sys.argv[1:] if argv is None else argv)]
     try:

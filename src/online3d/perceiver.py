@@ -26,6 +26,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from online3d.allocator import tune_allocator
 from online3d.data.frame import Frame, InvalidFrameError
 from online3d.data.preprocess import PreprocessConfig, collate, preprocess_frame
 from online3d.factory.runs import (
@@ -262,6 +263,7 @@ class OnlinePerceiver:
                 "OnlinePerceiver: give a detector or an instance model, not both (the instance "
                 "model's boxes are the detection output)"
             )
+        tune_allocator()  # freed step buffers stay mapped (online3d.allocator)
         self.device = torch.device(device)
         self.model = None if model is None else _for_inference(model, self.device)
         self.detector = None if detector is None else _for_inference(detector, self.device)

@@ -32,6 +32,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from online3d.allocator import allocator_tuned
+
 PACKAGE_DIR = Path(__file__).resolve().parents[1]
 """The online3d package folder: its git checkout (if any) is the repository recorded."""
 
@@ -168,12 +170,14 @@ def software_info() -> dict[str, Any]:
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU count, torch's thread count (as set now), thread variables, platform, GPU."""
+    """CPU count, torch's thread count (as set now), thread variables, whether the C allocator
+    keeps freed memory (:mod:`online3d.allocator`), platform, GPU."""
     info: dict[str, Any] = {
         "cpu_count": os.cpu_count(),
         "torch_threads": None,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "mkl_num_threads": os.environ.get("MKL_NUM_THREADS"),
+        "allocator_tuned": allocator_tuned(),
         "platform": platform.platform(),
         "cuda_device": None,
     }

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from online3d.allocator import tune_allocator
 from online3d.config import ExperimentConfig
 from online3d.models.norm import SyncRowBatchNorm
 from online3d.train.device import check_amp, resolve_device
@@ -210,7 +211,8 @@ def init_distributed(device: str = "cpu") -> DistContext:
 def setup_training(config: ExperimentConfig) -> DistContext:
     """What every trainer does first: take the device (``train.device``), join the process
     group (if any), refuse a batch that does not divide over the processes and their
-    micro-batches, and set this process's share of ``train.num_threads``."""
+    micro-batches, set this process's share of ``train.num_threads`` and keep freed memory in
+    the process (:func:`online3d.allocator.tune_allocator`)."""
     tc = config.train
     check_amp(tc.amp)
     ctx = init_distributed(tc.device)
@@ -220,6 +222,7 @@ def setup_training(config: ExperimentConfig) -> DistContext:
     if tc.workers < 0:
         raise ValueError(f"{config.name}: train.workers must be 0 or more, got {tc.workers}")
     torch.set_num_threads(ctx.threads(tc.num_threads))
+    tune_allocator()
     return ctx
 
 
