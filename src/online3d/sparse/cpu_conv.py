@@ -87,13 +87,20 @@ def kernel_tables(
     return gather, scatter
 
 
-def _gather_gemm(features: torch.Tensor, table: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """``out[o] = sum_k weight[k] @ features[table[o, k]]`` as gathers and one GEMM per chunk.
+def _gather_gemm(
+    features: torch.Tensor,
+    table: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``out[o] = sum_k weight[k] @ features[table[o, k]] (+ bias)`` as gathers and one GEMM
+    per chunk.
 
     Args:
         features: (N, C_in); a zero row is appended for the missing entries (``table == N``).
         table: (M, K) int64 rows into ``features`` (or N).
         weight: (K * C_in, C_out).
+        bias: optional (C_out,), added inside the GEMM.
 
     Returns:
         (M, C_out).
@@ -102,12 +109,20 @@ def _gather_gemm(features: torch.Tensor, table: torch.Tensor, weight: torch.Tens
     m, kvol = table.shape
     width = kvol * features.shape[1]
     step = max(1, _GATHER_BUDGET // max(width, 1))
+
+    def product(rows: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        g = padded.index_select(0, rows.reshape(-1)).view(-1, width)
+        if bias is None:
+            return torch.mm(g, weight, out=out) if out is not None else g @ weight
+        return torch.addmm(bias, g, weight, out=out) if out is not None else torch.addmm(
+            bias, g, weight)
+
     if m <= step:
-        return padded.index_select(0, table.reshape(-1)).view(m, width) @ weight
+        return product(table)
     out = features.new_empty((m, weight.shape[1]))
     for a in range(0, m, step):
         rows = table[a : a + step]
-        out[a : a + len(rows)] = padded.index_select(0, rows.reshape(-1)).view(-1, width) @ weight
+        product(rows, out[a : a + len(rows)])
     return out
 
 
@@ -184,9 +199,25 @@ def _cached_tables(
     return tables
 
 
-def cpu_conv_forward(m: Any, x: Any) -> Any:
+def gemm_weight(m: Any, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """(K * C_in, C_out) GEMM layout of layer ``m``'s weight (or of ``weight``, spconv's
+    layout ``(C_out, *kernel, C_in)`` of that layer): what :func:`cpu_conv_forward`
+    multiplies by, and what its ``gemm`` argument takes."""
+    w = m.weight if weight is None else weight
+    w = w.reshape(m.out_channels, -1, m.in_channels)
+    return w.permute(1, 2, 0).reshape(-1, m.out_channels)
+
+
+def cpu_conv_forward(
+    m: Any, x: Any, gemm: torch.Tensor | None = None, bias: torch.Tensor | None = None
+) -> Any:
     """One sparse convolution layer ``m`` (any backend's class, spconv's attributes) on a
-    CPU sparse tensor ``x``; returns a tensor of ``x``'s type."""
+    CPU sparse tensor ``x``; returns a tensor of ``x``'s type.
+
+    ``gemm`` ((K * C_in, C_out), :func:`gemm_weight`'s layout) and ``bias`` ((C_out,)), when
+    given, replace the layer's weight and bias, without autograd: the inference path of a
+    layer whose batch norm is folded into them (:mod:`online3d.models.point.blocks`); the
+    kernel map is the layer's own either way."""
     features = x.features
     if features.shape[1] != m.in_channels:
         raise ValueError(
@@ -201,13 +232,19 @@ def cpu_conv_forward(m: Any, x: Any) -> Any:
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
     if dtype is not None:
         features = features.to(dtype)
-    weight = m.weight.reshape(m.out_channels, -1, m.in_channels).to(features.dtype)
-    bias = None if m.bias is None else m.bias.to(features.dtype)
+    if gemm is None:
+        weight = m.weight.reshape(m.out_channels, -1, m.in_channels).to(features.dtype)
+        bias = None if m.bias is None else m.bias.to(features.dtype)
+    else:
+        gemm, bias = gemm.to(features.dtype), None if bias is None else bias.to(features.dtype)
     out_tensor = x.shadow_copy()
     if m.conv1x1:
-        out = features @ weight[:, 0, :].t()
-        if bias is not None:
-            out = out + bias
+        if gemm is not None:
+            out = features @ gemm if bias is None else torch.addmm(bias, features, gemm)
+        else:
+            out = features @ weight[:, 0, :].t()
+            if bias is not None:
+                out = out + bias
         out_tensor = out_tensor.replace_feature(out)
         out_tensor.indices = indices
         return out_tensor
@@ -290,10 +327,13 @@ def cpu_conv_forward(m: Any, x: Any) -> Any:
         tables = _cached_tables(
             datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
         )
-    with torch.autocast("cpu", enabled=False):  # the inputs already have one dtype
-        out = _TableConv.apply(features.contiguous(), weight, *tables)
-    if bias is not None:
-        out = out + bias
+    if gemm is not None:
+        out = _gather_gemm(features.contiguous(), tables[0], gemm, bias)
+    else:
+        with torch.autocast("cpu", enabled=False):  # the inputs already have one dtype
+            out = _TableConv.apply(features.contiguous(), weight, *tables)
+        if bias is not None:
+            out = out + bias
     out_tensor = out_tensor.replace_feature(out)
     out_tensor.indices = out_ids.contiguous()
     out_tensor.indice_dict = indice_dict

@@ -6,7 +6,8 @@ position and colour of those points. Its size grows with the observed *area*, no
 stream length; ``max_voxels`` optionally bounds it (the voxels farthest from the camera go).
 
 Cost per frame does not grow with the scene. Voxels live in rows, in order of arrival, stored
-in fixed-size chunks; a key -> row dictionary finds a frame's voxels. An update copies only
+in fixed-size chunks; a key -> row hash index (:class:`~online3d.sparse.key_index.KeyIndex`)
+finds a frame's voxels. An update copies only
 the chunks the frame touches (copy on write), so a :class:`FusionSnapshot` (a tuple of chunk
 references) is immutable and costs nothing to take: later frames never change it. Updates are
 two-phase: :meth:`SemanticFusion.prepare` computes the next state without changing anything,
@@ -23,6 +24,7 @@ from typing import Any
 import torch
 
 from online3d.sparse import coords_to_keys
+from online3d.sparse.key_index import KeyIndex
 from online3d.sparse.tensor import KEY_COORD_BITS
 
 # saved states record how their voxel keys were packed; another packing is refused
@@ -89,8 +91,8 @@ class FusionUpdate:
 
     base: FusionSnapshot
     after: FusionSnapshot
-    new_keys: list[int]
-    index: dict[int, int] | None  # a whole new index (after a cap), else None
+    new_keys: torch.Tensor  # (n,) int64 keys of the new rows, in row order
+    index: KeyIndex | None  # a whole new index (after a cap), else None
 
 
 class SemanticFusion:
@@ -117,7 +119,7 @@ class SemanticFusion:
 
     def reset(self) -> None:
         self._snap = FusionSnapshot((), 0, self.num_classes)
-        self._index: dict[int, int] = {}
+        self._index = KeyIndex()
 
     def __len__(self) -> int:
         return self._snap.rows
@@ -153,8 +155,7 @@ class SemanticFusion:
 
     def rows_of(self, keys: torch.Tensor) -> torch.Tensor:
         """(Q,) int64 row of each voxel key, -1 where the voxel was never observed."""
-        get = self._index.get
-        return torch.tensor([get(k, -1) for k in keys.tolist()], dtype=torch.int64)
+        return self._index.lookup(keys)
 
     def labels_of_keys(self, keys: torch.Tensor) -> torch.Tensor:
         """(Q,) int64 fused label of each voxel key (-1 where never observed)."""
@@ -207,12 +208,12 @@ class SemanticFusion:
 
         base = self._snap
         if len(uk) == 0:
-            return FusionUpdate(base, base, [], None)
+            return FusionUpdate(base, base, uk, None)
         rows = self.rows_of(uk)
         new = rows < 0
         n_new = int(new.sum())
         rows[new] = torch.arange(base.rows, base.rows + n_new)
-        new_keys = uk[new].tolist()
+        new_keys = uk[new]
         chunk_of = rows // CHUNK_ROWS
         touched, tinv = torch.unique(chunk_of, return_inverse=True)
         stacked = [base.chunks[i] if i < len(base.chunks) else self._empty_chunk()
@@ -250,8 +251,7 @@ class SemanticFusion:
             self._index = update.index
         else:
             start = update.base.rows
-            rows = range(start, start + len(update.new_keys))
-            self._index.update(zip(update.new_keys, rows, strict=True))
+            self._index.insert(update.new_keys, torch.arange(start, start + len(update.new_keys)))
         self._snap = update.after
 
     def update(
@@ -275,7 +275,7 @@ class SemanticFusion:
 
     def _trimmed(
         self, snap: FusionSnapshot, camera: torch.Tensor
-    ) -> tuple[FusionSnapshot, dict[int, int]]:
+    ) -> tuple[FusionSnapshot, KeyIndex]:
         assert self.max_voxels is not None
         keep_n = max(1, int(0.9 * self.max_voxels))
         dist = (snap.sums[:, :3] / snap.counts[:, None] - camera).norm(dim=1)
@@ -286,7 +286,7 @@ class SemanticFusion:
 
     def _from_arrays(
         self, keys: torch.Tensor, scores: torch.Tensor, sums: torch.Tensor, counts: torch.Tensor
-    ) -> tuple[FusionSnapshot, dict[int, int]]:
+    ) -> tuple[FusionSnapshot, KeyIndex]:
         n = len(keys)
         chunks = []
         for s in range(0, n, CHUNK_ROWS):
@@ -296,7 +296,7 @@ class SemanticFusion:
             for e, p in zip(empty, part, strict=True):
                 e[:m] = p[s : s + m]
             chunks.append(empty)
-        index = dict(zip(keys.tolist(), range(n), strict=True))
+        index = KeyIndex.from_arrays(keys, torch.arange(n))
         return FusionSnapshot(tuple(chunks), n, self.num_classes), index
 
     # ------------------------------------------------------------------ persistence

@@ -1,11 +1,61 @@
-"""Sparse residual building blocks (BN and ReLU act on the features of a sparse tensor)."""
+"""Sparse residual building blocks (BN and ReLU act on the features of a sparse tensor).
+
+In inference on the CPU (eval mode, no autograd, no autocast) each block folds its batch norms
+into its convolutions: ``bn(conv(x)) = conv'(x) + b'`` with the weight scaled per output
+channel and the shift added inside the GEMM (:func:`online3d.sparse.cpu_conv.cpu_conv_forward`
+with ``gemm`` / ``bias``), so a block runs no batch-norm kernel and no separate bias add; the
+folded weights are cached until a weight or a statistic changes
+(:class:`~online3d.models.norm.FoldedWeights`). ``FOLD_BATCH_NORMS = False`` turns it off (the
+tests compare both paths).
+"""
 
 from __future__ import annotations
 
+from typing import Any
+
+import torch
 from torch import nn
 
-from online3d.models.norm import RowBatchNorm1d
+from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, eval_affine
 from online3d.sparse import SparseConvTensor, SubMConv3d
+
+FOLD_BATCH_NORMS = True
+
+
+def _folds(module: nn.Module, x: SparseConvTensor) -> bool:
+    """Whether ``module`` runs its folded inference path on ``x``."""
+    return (
+        FOLD_BATCH_NORMS
+        and not module.training
+        and not torch.is_grad_enabled()
+        and x.features.device.type == "cpu"
+        and x.features.dtype == torch.float32
+        and not torch.is_autocast_enabled("cpu")
+    )
+
+
+def _fold(conv: nn.Module, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K * C_in, C_out) GEMM weight and (C_out,) bias of ``bn(conv(x))`` (eval mode)."""
+    from online3d.sparse.cpu_conv import gemm_weight  # CPU only: imports spconv
+
+    scale, shift = eval_affine(bn, conv.bias)
+    w = conv.weight.double() * scale.view(-1, *([1] * (conv.weight.ndim - 1)))
+    return gemm_weight(conv, w.float()).contiguous(), shift.float()
+
+
+def _sources(*pairs: tuple[nn.Module, nn.BatchNorm1d]) -> list[torch.Tensor]:
+    out = []
+    for conv, bn in pairs:
+        out += [conv.weight, *bn_tensors(bn)] + ([] if conv.bias is None else [conv.bias])
+    return out
+
+
+def _conv(conv: nn.Module, x: SparseConvTensor, folded: tuple[torch.Tensor, torch.Tensor],
+          relu: bool) -> SparseConvTensor:  # fmt: skip
+    from online3d.sparse.cpu_conv import cpu_conv_forward
+
+    out = cpu_conv_forward(conv, x, *folded)
+    return out.replace_feature(out.features.relu_()) if relu else out
 
 
 class SparseBNReLU(nn.Module):
@@ -31,8 +81,14 @@ class SparseConvBlock(nn.Module):
         super().__init__()
         self.conv = conv
         self.norm = SparseBNReLU(channels, relu)
+        self._folded = FoldedWeights()
 
     def forward(self, x: SparseConvTensor) -> SparseConvTensor:
+        if _folds(self, x):
+            pair = (self.conv, self.norm.bn)
+            folded = self._folded.get(_sources(pair), x.features.dtype, x.features.device,
+                                      lambda: _fold(*pair))  # fmt: skip
+            return _conv(self.conv, x, folded, self.norm.relu)
         return self.norm(self.conv(x))
 
 
@@ -53,8 +109,19 @@ class SparseBasicBlock(nn.Module):
             self.shortcut = SparseConvBlock(
                 SubMConv3d(in_channels, out_channels, 1), out_channels, relu=False
             )
+        self._folded = FoldedWeights()
+
+    def _pairs(self) -> list[tuple[nn.Module, Any]]:
+        return [(self.conv1, self.norm1.bn), (self.conv2, self.norm2.bn)]
 
     def forward(self, x: SparseConvTensor) -> SparseConvTensor:
+        if _folds(self, x):
+            pairs = self._pairs()
+            f1, f2 = self._folded.get(_sources(*pairs), x.features.dtype, x.features.device,
+                                      lambda: [_fold(*p) for p in pairs])  # fmt: skip
+            y = _conv(self.conv2, _conv(self.conv1, x, f1, True), f2, False)
+            skip = x if self.shortcut is None else self.shortcut(x)  # folded on its own
+            return y.replace_feature(y.features.add_(skip.features).relu_())
         y = self.norm2(self.conv2(self.norm1(self.conv1(x))))
         skip = x if self.shortcut is None else self.shortcut(x)
         return y.replace_feature((y.features + skip.features).relu())
