@@ -10,7 +10,7 @@ from torch import nn
 from online3d.models.point import blocks
 from online3d.models.point.minkunet import MinkUNet, MinkUNetConfig
 from online3d.models.point.sparse_resnet import SparseResNet, sparse_resnet_small_config
-from online3d.sparse import make_sparse
+from online3d.sparse import SparseConvTensor, make_sparse
 
 
 def _random_statistics(model: nn.Module, seed: int) -> None:
@@ -106,3 +106,41 @@ def test_folded_detector_head_with_transposed_convs(monkeypatch) -> None:
         for name in ("cls_logits", "centerness", "distances"):
             a, b = getattr(p, name), getattr(f, name)
             assert float((a - b).abs().max()) <= 1e-5 * max(1.0, float(a.abs().max()))
+
+
+def test_shared_kernel_maps_equal_fresh_ones(monkeypatch) -> None:
+    """Two backbones on the same sites reuse each other's kernel maps in inference
+    (cpu_conv.SHARE_KERNEL_MAPS), with the outputs of maps built afresh; equal sums of
+    different sites (rows permuted) do not share."""
+    from online3d.sparse import cpu_conv
+
+    torch.manual_seed(5)
+    a = SparseResNet(sparse_resnet_small_config(3, 8)).eval()
+    b = SparseResNet(sparse_resnet_small_config(3, 8)).eval()
+    x = _input(5, n=2500)
+    built = []
+    real = cpu_conv._new_map
+    monkeypatch.setattr(cpu_conv, "_new_map", lambda *args: built.append(1) or real(*args))
+    with torch.no_grad():
+        monkeypatch.setattr(cpu_conv, "SHARE_KERNEL_MAPS", False)
+        fresh = [a(x), b(x)]
+        n_fresh = len(built)
+        cpu_conv.clear_shared_maps()
+        monkeypatch.setattr(cpu_conv, "SHARE_KERNEL_MAPS", True)
+        built.clear()
+        shared = [a(x), b(x)]
+        assert len(built) == n_fresh // 2  # the second backbone built none
+        perm = torch.randperm(len(x.indices), generator=torch.Generator().manual_seed(0))
+        y = SparseConvTensor(x.features[perm], x.indices[perm].contiguous(), x.spatial_shape,
+                             x.batch_size)  # fmt: skip
+        built.clear()
+        permuted = a(y)
+        assert len(built) == n_fresh // 2  # same sum of sites, other order: maps of its own
+    for fr, sh in zip(fresh, shared, strict=True):
+        for p, q in zip(fr, sh, strict=True):
+            assert torch.equal(p.indices, q.indices) and torch.equal(p.features, q.features)
+    with torch.no_grad():
+        monkeypatch.setattr(cpu_conv, "SHARE_KERNEL_MAPS", False)
+        reference = a(y)
+    for p, q in zip(reference, permuted, strict=True):
+        assert torch.equal(p.indices, q.indices) and torch.equal(p.features, q.features)

@@ -13,6 +13,7 @@ so a GPU-only install with spconv-triton never needs it.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any
 
 import torch
@@ -208,6 +209,81 @@ def gemm_weight(m: Any, weight: torch.Tensor | None = None) -> torch.Tensor:
     return w.permute(1, 2, 0).reshape(-1, m.out_channels)
 
 
+SHARE_KERNEL_MAPS = True
+"""In inference (no autograd) a kernel map is looked up by its input sites and the layer's
+geometry before it is built: the segmenter's and the detector's backbones voxelise the same
+frame at the same size (their stem, strided and submanifold maps are the same), a decoder's
+stride-1 map is the stem's, and a detection head's level maps are the backbone's. False
+builds every map (the tests compare both)."""
+
+_SHARED_ENTRIES = 32
+_SHARED: OrderedDict[tuple, Any] = OrderedDict()
+_FINGERPRINT = torch.tensor([0x2545F491, 0x9E3779B9, 0x7F4A7C15, 0x632BE5AB, 0x1B873593],
+                            dtype=torch.int64)  # fmt: skip
+
+
+def clear_shared_maps() -> None:
+    """Drop the kernel maps kept for reuse (:data:`SHARE_KERNEL_MAPS`)."""
+    _SHARED.clear()
+
+
+def _new_map(m: Any, indices: torch.Tensor, spatial_shape: Any, batch_size: int) -> Any:
+    """The kernel map of layer ``m`` on ``indices`` as spconv's ``IndiceData`` record (a
+    torch-built submanifold map carries its gather table as ``_online3d_tables``)."""
+    geometry = {"algo": ConvAlgo.Native, "ksize": m.kernel_size, "stride": m.stride,
+                "padding": m.padding, "dilation": m.dilation}  # fmt: skip
+    if (
+        USE_TORCH_SUBM_MAPS
+        and m.subm
+        and indices.shape[1] == 4
+        and all(k % 2 for k in m.kernel_size)
+    ):
+        gather = submanifold_table(indices, tuple(m.kernel_size), tuple(m.dilation))
+        pairs = torch.zeros((2, gather.shape[1], 0), dtype=torch.int32)
+        pair_num = torch.zeros((gather.shape[1],), dtype=torch.int32)
+        datas = IndiceData(indices, indices, pairs, pair_num, spatial_shape, spatial_shape,
+                           is_subm=True, **geometry)  # fmt: skip
+        datas._online3d_tables = (gather, None)  # type: ignore[attr-defined]
+        return datas
+    if m.subm:
+        out_shape = spatial_shape
+    elif m.transposed:
+        out_shape = ops.get_deconv_output_size(
+            spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation, m.output_padding
+        )
+    else:
+        out_shape = ops.get_conv_output_size(
+            spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation
+        )
+    out_ids, pairs, pair_num = ops.get_indice_pairs(
+        indices, batch_size, spatial_shape, ConvAlgo.Native, m.kernel_size, m.stride,
+        m.padding, m.dilation, m.output_padding, m.subm, m.transposed,
+    )  # fmt: skip
+    return IndiceData(out_ids, indices, pairs, pair_num, spatial_shape, out_shape,
+                      is_subm=m.subm, **geometry)  # fmt: skip
+
+
+def _shared_map(m: Any, indices: torch.Tensor, spatial_shape: Any, batch_size: int) -> Any:
+    """:func:`_new_map`, or in inference the same map built earlier for equal input sites and
+    layer geometry (:data:`SHARE_KERNEL_MAPS`; the last :data:`_SHARED_ENTRIES` maps)."""
+    if not SHARE_KERNEL_MAPS or torch.is_grad_enabled():
+        return _new_map(m, indices, spatial_shape, batch_size)
+    fingerprint = int((indices.to(torch.int64) * _FINGERPRINT[: indices.shape[1]]).sum())
+    key = (bool(m.subm), bool(m.transposed), tuple(m.kernel_size), tuple(m.stride),
+           tuple(m.padding), tuple(m.dilation), tuple(m.output_padding),
+           tuple(int(v) for v in spatial_shape), int(batch_size), tuple(indices.shape),
+           fingerprint)  # fmt: skip
+    hit = _SHARED.get(key)
+    if hit is not None and torch.equal(hit.indices, indices):  # the sum can collide: compare
+        _SHARED.move_to_end(key)
+        return hit
+    datas = _new_map(m, indices, spatial_shape, batch_size)
+    _SHARED[key] = datas
+    while len(_SHARED) > _SHARED_ENTRIES:
+        _SHARED.popitem(last=False)
+    return datas
+
+
 def cpu_conv_forward(
     m: Any, x: Any, gemm: torch.Tensor | None = None, bias: torch.Tensor | None = None
 ) -> Any:
@@ -265,63 +341,12 @@ def cpu_conv_forward(
             raise ValueError(f"indice_key {m.indice_key!r} is reused by a non-submanifold layer")
         out_ids, pairs, pair_num = datas.out_indices, datas.indice_pairs, datas.indice_pair_num
         out_shape = spatial_shape
-    elif (
-        USE_TORCH_SUBM_MAPS
-        and m.subm
-        and indices.shape[1] == 4
-        and all(k % 2 for k in m.kernel_size)
-    ):
-        out_ids, out_shape = indices, spatial_shape
-        gather = submanifold_table(indices, tuple(m.kernel_size), tuple(m.dilation))
-        pairs = torch.zeros((2, gather.shape[1], 0), dtype=torch.int32)
-        pair_num = torch.zeros((gather.shape[1],), dtype=torch.int32)
-        tables = (gather, None)
-        if m.indice_key is not None:
-            datas = indice_dict[m.indice_key] = IndiceData(
-                out_ids, indices, pairs, pair_num, spatial_shape, out_shape, is_subm=True,
-                algo=ConvAlgo.Native, ksize=m.kernel_size, stride=m.stride, padding=m.padding,
-                dilation=m.dilation,
-            )  # fmt: skip
-            datas._online3d_tables = tables  # type: ignore[attr-defined]
     else:
-        if m.subm:
-            out_shape = spatial_shape
-        elif m.transposed:
-            out_shape = ops.get_deconv_output_size(
-                spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation, m.output_padding
-            )
-        else:
-            out_shape = ops.get_conv_output_size(
-                spatial_shape, m.kernel_size, m.stride, m.padding, m.dilation
-            )
-        out_ids, pairs, pair_num = ops.get_indice_pairs(
-            indices,
-            x.batch_size,
-            spatial_shape,
-            ConvAlgo.Native,
-            m.kernel_size,
-            m.stride,
-            m.padding,
-            m.dilation,
-            m.output_padding,
-            m.subm,
-            m.transposed,
-        )
+        datas = _shared_map(m, indices, spatial_shape, x.batch_size)
         if m.indice_key is not None:
-            datas = indice_dict[m.indice_key] = IndiceData(
-                out_ids,
-                indices,
-                pairs,
-                pair_num,
-                spatial_shape,
-                out_shape,
-                is_subm=m.subm,
-                algo=ConvAlgo.Native,
-                ksize=m.kernel_size,
-                stride=m.stride,
-                padding=m.padding,
-                dilation=m.dilation,
-            )
+            indice_dict[m.indice_key] = datas
+        out_ids, pairs, pair_num = datas.out_indices, datas.indice_pairs, datas.indice_pair_num
+        out_shape = datas.out_spatial_shape
     num_out = int(out_ids.shape[0])
     if tables is None:
         tables = _cached_tables(
