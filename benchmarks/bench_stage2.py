@@ -1,6 +1,8 @@
-"""Stage-2 training speed: the code of a baseline commit against the working tree, in one run.
+"""Training speed: the code of a baseline commit against the working tree, in one run.
 
-For each stage-2 config (default: the shipped semantic and detection adapter recipes) it
+For each config (stage 2: the semantic and detection adapter recipes, by default; with
+``--stage1`` the single-view recipes ``semseg_synth_sv`` and ``det_synth_sv``, their 2D
+pre-training phase left out, so the main phase is what is timed) it
 trains a few steps with the baseline commit's code (checked out into a temporary git
 worktree), with this checkout's code in one process, and with this checkout's code under
 ``torchrun`` in ``--procs`` processes that share the same threads (each takes its share of
@@ -12,9 +14,12 @@ first ``--warmup`` steps are not timed. Timing comes from the run's own ``log.js
 
     .venv/bin/python benchmarks/bench_stage2.py --baseline a3d3ad8
     # -> benchmarks/results/bench_stage2.json, a table on stdout
+    .venv/bin/python benchmarks/bench_stage2.py --baseline 8867bee --stage1 \
+        --out benchmarks/results/bench_stage1.json
 
-Needs ``data/synth_train`` and the single-view runs ``runs/{semseg,det}_synth_sv`` (README,
-"Reproducing the benchmark").
+Needs ``data/synth_train`` and, for stage 2, the single-view runs ``runs/{semseg,det}_synth_sv``
+(``online3d export <shipped online run> runs/semseg_synth_sv --single-view --full-precision``
+gives one of the shipped architecture).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ CONFIGS = (
     "configs/semseg_synth_online_adapters.json",
     "configs/det_synth_online_adapters_long.json",
 )
+STAGE1_CONFIGS = ("configs/semseg_synth_sv.json", "configs/det_synth_sv.json")
 
 RUNNER = r"""
 import sys
@@ -48,7 +54,7 @@ from online3d.config import load_experiment, replace
 cfg = load_experiment(sys.argv[2])
 steps, out = int(sys.argv[3]), Path(sys.argv[4])
 train = replace(cfg.train, steps=steps, log_every=1, checkpoint_every=10**9,
-                init_from=sys.argv[5])
+                init_from=sys.argv[5] or None, image_pretrain_steps=0)
 cfg = replace(cfg, train=train, data=replace(cfg.data, train_root=sys.argv[6]))
 if cfg.task == "semseg":
     from online3d.train.semseg import train_semseg as train
@@ -69,7 +75,7 @@ def _timed_steps(log: Path, warmup: int) -> tuple[float, int]:
     return elapsed[last] - elapsed[warmup], last - warmup
 
 
-def _run_once(src: Path, config: Path, steps: int, init: Path, data: Path, work: Path,
+def _run_once(src: Path, config: Path, steps: int, init: Path | str, data: Path, work: Path,
               warmup: int, threads: int, procs: int = 1) -> float:  # fmt: skip
     """Steps per second of one run; ``procs`` > 1 runs it under torchrun with that many
     processes sharing the ``threads``."""
@@ -95,7 +101,9 @@ def _run_once(src: Path, config: Path, steps: int, init: Path, data: Path, work:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", default="a3d3ad8", help="commit whose code is the baseline")
-    ap.add_argument("--configs", nargs="+", default=list(CONFIGS))
+    ap.add_argument("--configs", nargs="+", default=None,
+                    help="configs to time (default: the stage-2 recipes, or --stage1's)")
+    ap.add_argument("--stage1", action="store_true", help="the single-view recipes")
     ap.add_argument("--steps", type=int, default=8, help="timed steps per run")
     ap.add_argument("--warmup", type=int, default=2, help="untimed first steps per run")
     ap.add_argument("--rounds", type=int, default=3, help="baseline / current pairs per config")
@@ -104,6 +112,8 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=ROOT / "data/synth_train")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_stage2.json")
     args = ap.parse_args()
+    if args.configs is None:
+        args.configs = list(STAGE1_CONFIGS if args.stage1 else CONFIGS)
     work = Path(tempfile.mkdtemp(prefix="online3d-stage2-"))
     base_tree = work / "baseline"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet",
@@ -112,7 +122,8 @@ def main() -> int:
     try:
         for cfg_rel in args.configs:
             cfg_path = ROOT / cfg_rel
-            init = ROOT / json.loads(cfg_path.read_text())["train"]["init_from"]
+            init_from = json.loads(cfg_path.read_text())["train"].get("init_from")
+            init = "" if init_from is None else ROOT / init_from
             variants = {
                 "baseline": (base_tree / "src", base_tree / cfg_rel, 1),
                 "current": (ROOT / "src", cfg_path, 1),
@@ -145,7 +156,8 @@ def main() -> int:
             ratio = "" if sp is None else f"{sp['median']:.2f}x ({sp['min']:.2f}-{sp['max']:.2f})"
             print(f"{row['config']:44s} {name:22s} {statistics.median(rates):8.3f} {ratio:>18s}")
     atomic_write_json(args.out, {
-        "benchmark": "stage2_speed",
+        "benchmark": "training_speed",
+        "stage": 1 if args.stage1 else 2,
         "baseline_commit": subprocess.run(
             ["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
             text=True, check=True).stdout.strip(),
