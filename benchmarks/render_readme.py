@@ -25,7 +25,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
-from render_speed import bf16_accuracy, steady_ab  # noqa: E402
+from render_speed import bf16_accuracy, speed_commits, steady_ab, training_speed  # noqa: E402
 from render_training import (  # noqa: E402
     ablations_sv120ft,
     curve_det_offline120,
@@ -491,6 +491,8 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "ablations_sv120ft": ablations_sv120ft,
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
+    "speed_commits": speed_commits,
+    "training_speed": training_speed,
     "bf16_accuracy": bf16_accuracy,
     "sensor_shift": sensor_shift,
     "curve_inst_sv": curve_inst_sv,

@@ -80,3 +80,60 @@ def bf16_accuracy() -> str:
     where = ", ".join(f"`{(RESULTS / f'bf16_{t}.json').relative_to(RESULTS.parent.parent)}`"
                       for t, _ in BF16_ROWS)  # fmt: skip
     return "\n".join(lines + ["", f"(%; {where})"])
+
+
+SPEED_RUNS = ("speed_issue25/commits_8867bee_run1.json", "speed_issue25/commits_8867bee_run2.json")
+"""``bench_commits.py`` runs of this code against 8867bee (the commit before issue 25's first
+speed change), in the order they ran."""
+
+
+def speed_commits() -> str:
+    """Per run and window: the baseline's and this code's median steps, the speed-ups, this
+    code's online / single-view ratio and its online drift."""
+    lines = ["| run | keyframes | single-view: 8867bee / now (ms) | speed-up | online: 8867bee "
+             "/ now (ms) | speed-up | now: online / SV, per keyframe | window medians |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    drifts = []
+    for run, name in enumerate(SPEED_RUNS, 1):
+        d = load(name)
+        for w, e in d["windows"].items():
+            b, c = e["median_s"]["baseline"], e["median_s"]["current"]
+            r = e["online_over_sv"]["current"]
+            lines.append(
+                f"| {run} | {w} | {1000 * b['sv']:.0f} / {1000 * c['sv']:.0f} "
+                f"| **{e['speedup']['sv']:.2f}x** | {1000 * b['online']:.0f} / "
+                f"{1000 * c['online']:.0f} | {e['speedup']['online']:.2f}x "
+                f"| {r['per_keyframe_median']:.2f} | {r['window_medians']:.2f} |"
+            )
+        win = d["windows"]
+        drifts.append(f"{win['180-200']['median_s']['current']['online'] / win['1-20']['median_s']['current']['online']:.2f}")  # noqa: E501
+    cpu = load(SPEED_RUNS[0])["provenance"].get("machine", {}).get("platform", "")
+    lines += ["", f"(`benchmarks/results/{SPEED_RUNS[0].split('/')[0]}/`, "
+              f"{load(SPEED_RUNS[0])['keyframes']} keyframes, {load(SPEED_RUNS[0])['points']:,} "
+              f"points, {load(SPEED_RUNS[0])['threads']} threads; this code's online drift, "
+              f"keyframes 180-200 over 1-20: {' and '.join(drifts)}; {cpu})"]  # fmt: skip
+    return "\n".join(lines)
+
+
+TRAIN_RUNS = ("speed_issue25/train_stage1_8867bee.json", "speed_issue25/train_stage2_8867bee.json")
+
+
+def training_speed() -> str:
+    """Steps per second of the stage-1 and stage-2 recipes, baseline against this code."""
+    lines = ["| stage | config | variant | steps / s | speed-up (range over rounds) |",
+             "|---:|---|---|---:|---|"]  # fmt: skip
+    for name in TRAIN_RUNS:
+        d = load(name)
+        for row in d["rows"]:
+            for variant, rates in row["steps_per_s"].items():
+                sp = row["speedup"].get(variant)
+                ratio = "1" if sp is None else (
+                    f"**{sp['median']:.2f}x** ({sp['min']:.2f}-{sp['max']:.2f})")
+                cfg = row["config"].split("/")[-1].removesuffix(".json")
+                lines.append(f"| {d['stage']} | `{cfg}` | {variant} | "
+                             f"{statistics.median(rates):.3f} | {ratio} |")  # fmt: skip
+    d = load(TRAIN_RUNS[0])
+    lines += ["", f"(median of {d['rounds']} rounds of {d['steps']} timed steps after "
+              f"{d['warmup']}, {d['threads']} threads; the baseline is `{d['baseline_commit'][:7]}`,"
+              " run alternately with this code; `benchmarks/results/speed_issue25/train_*.json`)"]
+    return "\n".join(lines)
