@@ -25,7 +25,13 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from render_common import RESULTS, ROOT, load, pct  # noqa: E402
-from render_speed import bf16_accuracy, speed_commits, steady_ab, training_speed  # noqa: E402
+from render_speed import (  # noqa: E402
+    bf16_accuracy,
+    speed_commits,
+    speed_steps,
+    steady_ab,
+    training_speed,
+)
 from render_training import (  # noqa: E402
     ablations_sv120ft,
     curve_det_offline120,
@@ -492,6 +498,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "rooms120_semseg": rooms120_semseg,
     "steady_ab": steady_ab,
     "speed_commits": speed_commits,
+    "speed_steps": speed_steps,
     "training_speed": training_speed,
     "bf16_accuracy": bf16_accuracy,
     "sensor_shift": sensor_shift,

@@ -106,7 +106,9 @@ def speed_commits() -> str:
                 f"| {r['per_keyframe_median']:.2f} | {r['window_medians']:.2f} |"
             )
         win = d["windows"]
-        drifts.append(f"{win['180-200']['median_s']['current']['online'] / win['1-20']['median_s']['current']['online']:.2f}")  # noqa: E501
+        late, early = win["180-200"], win["1-20"]
+        drift = late["median_s"]["current"]["online"] / early["median_s"]["current"]["online"]
+        drifts.append(f"{drift:.2f}")
     cpu = load(SPEED_RUNS[0])["provenance"].get("machine", {}).get("platform", "")
     lines += ["", f"(`benchmarks/results/{SPEED_RUNS[0].split('/')[0]}/`, "
               f"{load(SPEED_RUNS[0])['keyframes']} keyframes, {load(SPEED_RUNS[0])['points']:,} "
@@ -134,6 +136,31 @@ def training_speed() -> str:
                              f"{statistics.median(rates):.3f} | {ratio} |")  # fmt: skip
     d = load(TRAIN_RUNS[0])
     lines += ["", f"(median of {d['rounds']} rounds of {d['steps']} timed steps after "
-              f"{d['warmup']}, {d['threads']} threads; the baseline is `{d['baseline_commit'][:7]}`,"
-              " run alternately with this code; `benchmarks/results/speed_issue25/train_*.json`)"]
+              f"{d['warmup']}, {d['threads']} threads; the baseline is "
+              f"`{d['baseline_commit'][:7]}`, run alternately with this code; "
+              "`benchmarks/results/speed_issue25/train_*.json`)"]
+    return "\n".join(lines)
+
+
+SPEED_STEPS = (
+    ("step0_74ec25f_vs_8867bee", "the code before this session (74ec25f)"),
+    ("step1_allocator_vs_74ec25f", "+ the allocator's settings (became cd386f1)"),
+    ("step2_keyindex_fold_vs_cd386f1",
+     "+ the scene's hash index, folded batch norms (became 1c6dde5)"),
+    ("step3_shared_maps_vs_1c6dde5", "+ shared kernel maps (became 1241afd)"),
+)
+"""One ``bench_commits.py`` run per change, each against the commit before it; steps 1-3 ran
+from the working tree that was then committed unchanged (their provenance says dirty)."""
+
+
+def speed_steps() -> str:
+    lines = ["| change | against | single-view speed-up: 1-20 / 180-200 / all | online "
+             "speed-up: 1-20 / 180-200 / all |", "|---|---|---|---|"]  # fmt: skip
+    for name, label in SPEED_STEPS:
+        d = load(f"speed_issue25/{name}.json")
+        sp = {k: [d["windows"][w]["speedup"][k] for w in ("1-20", "180-200", "all")]
+              for k in ("sv", "online")}  # fmt: skip
+        lines.append(f"| {label} | {d['baseline_commit'][:7]} | "
+                     + " / ".join(f"{v:.2f}" for v in sp["sv"]) + " | "
+                     + " / ".join(f"{v:.2f}" for v in sp["online"]) + " |")
     return "\n".join(lines)
