@@ -275,12 +275,15 @@ def _shared_map(m: Any, indices: torch.Tensor, spatial_shape: Any, batch_size: i
            fingerprint)  # fmt: skip
     hit = _SHARED.get(key)
     if hit is not None and torch.equal(hit.indices, indices):  # the sum can collide: compare
-        _SHARED.move_to_end(key)
+        _SHARED[key] = _SHARED.pop(key, hit)  # the newest again (another thread may drop it)
         return hit
     datas = _new_map(m, indices, spatial_shape, batch_size)
     _SHARED[key] = datas
     while len(_SHARED) > _SHARED_ENTRIES:
-        _SHARED.popitem(last=False)
+        try:
+            _SHARED.popitem(last=False)
+        except KeyError:  # emptied by another thread meanwhile
+            break
     return datas
 
 
