@@ -24,6 +24,7 @@ import platform
 
 ENV_VAR = "ONLINE3D_MALLOC"
 MMAP_THRESHOLD = 256 << 20  # bytes; blocks at least this large are mapped on their own
+MMAP_THRESHOLD_FALLBACK = 32 << 20  # where glibc refuses the first (its older maximum)
 TRIM_THRESHOLD = 1 << 30  # bytes free at the heap's top before it is handed back
 TOP_PAD = 64 << 20  # bytes added to every heap extension
 # glibc's mallopt parameters (malloc.h)
@@ -45,12 +46,12 @@ def tune_allocator() -> bool:
     if os.environ.get(ENV_VAR, "").strip().lower() != "default" and _is_glibc():
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            applied = all(
-                libc.mallopt(param, value) == 1
-                for param, value in ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD),
-                                     (_M_TRIM_THRESHOLD, TRIM_THRESHOLD),
-                                     (_M_TOP_PAD, TOP_PAD))
-            )  # fmt: skip
+            # glibc releases before 2.35 cap the mmap threshold at 32 MiB on 64-bit systems
+            mmap_ok = any(libc.mallopt(_M_MMAP_THRESHOLD, v) == 1
+                          for v in (MMAP_THRESHOLD, MMAP_THRESHOLD_FALLBACK))  # fmt: skip
+            trim_ok = libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+            pad_ok = libc.mallopt(_M_TOP_PAD, TOP_PAD) == 1
+            applied = mmap_ok and trim_ok and pad_ok
         except (OSError, AttributeError):
             applied = False
     _STATE["applied"] = applied
