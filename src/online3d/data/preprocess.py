@@ -9,8 +9,9 @@ on the sampling settings.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -192,6 +193,22 @@ class Batch:
     labels: torch.Tensor | None
     instances: torch.Tensor | None
     size: int
+    _derived: dict[Hashable, Any] = field(default_factory=dict, init=False, repr=False,
+                                          compare=False)  # fmt: skip
+
+    def derived(self, name: Hashable, build: Callable[[], Any]) -> Any:
+        """``build()``, computed once per batch in inference: what several models compute
+        from the same batch (the segmenter's and the detector's voxelisation and projection
+        of the points) is done by the first. Keyed by ``name`` and by the identity and
+        version of the batch's tensors, so a tensor replaced or written in place is computed
+        afresh; with autograd on (training) it always calls ``build``."""
+        if torch.is_grad_enabled():
+            return build()
+        tensors = (self.points, self.colors, self.batch, self.K, self.T_wc)
+        key = (name, tuple((id(t), t._version) for t in tensors))
+        if key not in self._derived:
+            self._derived[key] = build()
+        return self._derived[key]
 
     def to(self, device: torch.device | str) -> Batch:
         def mv(t: torch.Tensor | None) -> torch.Tensor | None:

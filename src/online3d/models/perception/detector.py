@@ -124,15 +124,16 @@ class Detector(nn.Module):
         memories in ``state`` but not its step counter (the caller's step does)."""
         if len(batch.points) == 0:
             raise ValueError("Detector.forward: the batch has no points")
-        vox, pooled, inverse = voxelize_points(
+        vox, pooled, inverse = batch.derived(("voxelize", self.voxel_size), lambda: voxelize_points(
             batch.points, self.voxel_size, features=batch.colors - 0.5, batch=batch.batch
-        )
+        ))
         x, origin = make_sparse(pooled, vox[:, 1:], batch=vox[:, 0].long(), batch_size=batch.size)
         stem = self.backbone.forward_stem(x)
         if self.image_net is not None:
             assert self.fusion is not None
             img = self.image_features(batch, state)
-            uvz = project_to_pixels(batch.points, batch.K[batch.batch], batch.T_wc[batch.batch])
+            uvz = batch.derived("pixels", lambda: project_to_pixels(
+                batch.points, batch.K[batch.batch], batch.T_wc[batch.batch]))
             stem = self.fusion(
                 stem, img, self.image_net.out_strides[0], uvz[:, :2], batch.batch, inverse
             )

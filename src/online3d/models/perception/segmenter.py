@@ -103,10 +103,9 @@ class SemanticSegmenter(nn.Module):
 
     def forward(self, batch: Batch, state: StreamState | None = None) -> SegmenterOutput:
         """One step for B frames (one per stream). ``state`` is updated in place."""
-        centred = batch.colors - 0.5
-        vox, pooled, inverse = voxelize_points(
-            batch.points, self.voxel_size, features=centred, batch=batch.batch
-        )
+        vox, pooled, inverse = batch.derived(("voxelize", self.voxel_size), lambda: voxelize_points(
+            batch.points, self.voxel_size, features=batch.colors - 0.5, batch=batch.batch
+        ))
         x, origin = make_sparse(pooled, vox[:, 1:], batch=vox[:, 0].long(), batch_size=batch.size)
         stem = self.point_net.forward_stem(x)
         aux = None
@@ -114,7 +113,8 @@ class SemanticSegmenter(nn.Module):
             img, _ = self.image_features(batch, state)
             if self.aux_head is not None:
                 aux = self.aux_head(img)
-            uvz = project_to_pixels(batch.points, batch.K[batch.batch], batch.T_wc[batch.batch])
+            uvz = batch.derived("pixels", lambda: project_to_pixels(
+                batch.points, batch.K[batch.batch], batch.T_wc[batch.batch]))
             assert self.fusion is not None
             stem = self.fusion(
                 stem, img, self.image_net.out_stride, uvz[:, :2], batch.batch, inverse
