@@ -82,25 +82,29 @@ def bf16_accuracy() -> str:
     return "\n".join(lines + ["", f"(%; {where})"])
 
 
-SPEED_RUNS = ("speed_issue25/commits_8867bee_run1.json", "speed_issue25/commits_8867bee_run2.json")
-"""``bench_commits.py`` runs of this code against 8867bee (the commit before issue 25's first
-speed change), in the order they ran."""
+SPEED_RUNS = (
+    ("speed_issue25/commits_8867bee_run1.json", "1241afd"),
+    ("speed_issue25/commits_8867bee_run2.json", "1241afd"),
+    ("speed_issue25/commits_8867bee_run3.json", "9c6573c"),
+)
+"""``bench_commits.py`` runs against 8867bee (the commit before issue 25's first speed change),
+in the order they ran, with the commit whose code (``src/``) was measured."""
 
 
 def speed_commits() -> str:
     """Per run and window: the baseline's and this code's median steps, the speed-ups, this
     code's online / single-view ratio and its online drift."""
-    lines = ["| run | keyframes | single-view: 8867bee / now (ms) | speed-up | online: 8867bee "
-             "/ now (ms) | speed-up | now: online / SV, per keyframe | window medians |",
-             "|---:|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines = ["| run | code | keyframes | single-view: 8867bee / now (ms) | speed-up | online: "
+             "8867bee / now (ms) | speed-up | now: online / SV, per keyframe | window medians |",
+             "|---:|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     drifts = []
-    for run, name in enumerate(SPEED_RUNS, 1):
+    for run, (name, code) in enumerate(SPEED_RUNS, 1):
         d = load(name)
         for w, e in d["windows"].items():
             b, c = e["median_s"]["baseline"], e["median_s"]["current"]
             r = e["online_over_sv"]["current"]
             lines.append(
-                f"| {run} | {w} | {1000 * b['sv']:.0f} / {1000 * c['sv']:.0f} "
+                f"| {run} | {code} | {w} | {1000 * b['sv']:.0f} / {1000 * c['sv']:.0f} "
                 f"| **{e['speedup']['sv']:.2f}x** | {1000 * b['online']:.0f} / "
                 f"{1000 * c['online']:.0f} | {e['speedup']['online']:.2f}x "
                 f"| {r['per_keyframe_median']:.2f} | {r['window_medians']:.2f} |"
@@ -109,11 +113,12 @@ def speed_commits() -> str:
         late, early = win["180-200"], win["1-20"]
         drift = late["median_s"]["current"]["online"] / early["median_s"]["current"]["online"]
         drifts.append(f"{drift:.2f}")
-    cpu = load(SPEED_RUNS[0])["provenance"].get("machine", {}).get("platform", "")
-    lines += ["", f"(`benchmarks/results/{SPEED_RUNS[0].split('/')[0]}/`, "
-              f"{load(SPEED_RUNS[0])['keyframes']} keyframes, {load(SPEED_RUNS[0])['points']:,} "
-              f"points, {load(SPEED_RUNS[0])['threads']} threads; this code's online drift, "
-              f"keyframes 180-200 over 1-20: {' and '.join(drifts)}; {cpu})"]  # fmt: skip
+    first = load(SPEED_RUNS[0][0])
+    cpu = first["provenance"].get("machine", {}).get("platform", "")
+    lines += ["", f"(`benchmarks/results/{SPEED_RUNS[0][0].split('/')[0]}/`, "
+              f"{first['keyframes']} keyframes, {first['points']:,} points, {first['threads']} "
+              f"threads; the measured code's online drift, keyframes 180-200 over 1-20: "
+              f"{', '.join(drifts)}; {cpu})"]  # fmt: skip
     return "\n".join(lines)
 
 
