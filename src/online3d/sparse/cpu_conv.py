@@ -181,7 +181,7 @@ class _TableConv(torch.autograd.Function):
 
 
 def _cached_tables(
-    datas: IndiceData | None,
+    datas: IndiceData,
     pairs: torch.Tensor,
     pair_num: torch.Tensor,
     num_in: int,
@@ -189,14 +189,14 @@ def _cached_tables(
     subm: bool,
     inverse: bool,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """:func:`kernel_tables`, kept on spconv's kernel-map record when there is one."""
+    """:func:`kernel_tables`, kept on spconv's kernel-map record (every layer has one: its
+    own, one found by ``indice_key``, or a shared one)."""
     key = "_online3d_tables_inverse" if inverse else "_online3d_tables"
-    cached = getattr(datas, key, None) if datas is not None else None
+    cached = getattr(datas, key, None)
     if cached is not None and cached[0].shape == (num_out, pairs.shape[1]):
         return cached
     tables = kernel_tables(pairs, pair_num, num_in, num_out, subm, inverse)
-    if datas is not None:
-        setattr(datas, key, tables)
+    setattr(datas, key, tables)
     return tables
 
 
@@ -330,7 +330,6 @@ def cpu_conv_forward(
 
     indice_dict = x.indice_dict.copy()
     datas = x.find_indice_pair(m.indice_key) if m.indice_key is not None else None
-    tables: tuple[torch.Tensor, torch.Tensor | None] | None = None
     if m.inverse:
         if datas is None:
             raise KeyError(
@@ -351,10 +350,9 @@ def cpu_conv_forward(
         out_ids, pairs, pair_num = datas.out_indices, datas.indice_pairs, datas.indice_pair_num
         out_shape = datas.out_spatial_shape
     num_out = int(out_ids.shape[0])
-    if tables is None:
-        tables = _cached_tables(
-            datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
-        )
+    tables = _cached_tables(
+        datas, pairs, pair_num, int(features.shape[0]), num_out, m.subm, m.inverse
+    )
     if gemm is not None:
         out = _gather_gemm(features.contiguous(), tables[0], gemm, bias)
     else:

@@ -116,6 +116,6 @@ class KeyIndex:
             won = first[inv] == cand
             self._keys[cslot[won]] = keys[cand[won]]
             self._rows[cslot[won]] = rows[cand[won]]
-            taken = torch.zeros_like(pending, dtype=torch.bool)
-            taken[free.nonzero().squeeze(1)[won]] = True
+            taken = torch.zeros_like(free)
+            taken[free] = won
             pending, slot = pending[~taken], (slot[~taken] + 1) & mask
