@@ -18,7 +18,8 @@ import torch
 from PIL import Image
 
 from online3d.data.frame import Frame, InvalidFrameError
-from online3d.geometry.camera import pixels_to_world
+from online3d.geometry.camera import pixels_to_world, project_to_pixels
+from online3d.geometry.voxel import voxelize_points
 
 
 @dataclass(frozen=True)
@@ -209,6 +210,19 @@ class Batch:
         if key not in self._derived:
             self._derived[key] = build()
         return self._derived[key]
+
+    def voxels(self, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The points voxelised at ``voxel_size`` metres, the models' input: ``(coords (M, 4)
+        int32 (b, i, j, k), pooled (M, 3) mean colour - 0.5, inverse (P,) int64 voxel of each
+        point)`` (:func:`~online3d.geometry.voxel.voxelize_points`; :meth:`derived`)."""
+        return self.derived(("voxels", voxel_size), lambda: voxelize_points(
+            self.points, voxel_size, features=self.colors - 0.5, batch=self.batch))
+
+    def pixels(self) -> torch.Tensor:
+        """(P, 3) pixel column, row and depth of every point in its frame's image
+        (:func:`~online3d.geometry.camera.project_to_pixels`; :meth:`derived`)."""
+        return self.derived("pixels", lambda: project_to_pixels(
+            self.points, self.K[self.batch], self.T_wc[self.batch]))
 
     def to(self, device: torch.device | str) -> Batch:
         def mv(t: torch.Tensor | None) -> torch.Tensor | None:

@@ -17,8 +17,6 @@ import torch
 from torch import nn
 
 from online3d.data.preprocess import Batch
-from online3d.geometry.camera import project_to_pixels
-from online3d.geometry.voxel import voxelize_points
 from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.heads.fcaf3d import (
     FCAF3DHead,
@@ -124,16 +122,13 @@ class Detector(nn.Module):
         memories in ``state`` but not its step counter (the caller's step does)."""
         if len(batch.points) == 0:
             raise ValueError("Detector.forward: the batch has no points")
-        vox, pooled, inverse = batch.derived(("voxelize", self.voxel_size), lambda: voxelize_points(
-            batch.points, self.voxel_size, features=batch.colors - 0.5, batch=batch.batch
-        ))
+        vox, pooled, inverse = batch.voxels(self.voxel_size)
         x, origin = make_sparse(pooled, vox[:, 1:], batch=vox[:, 0].long(), batch_size=batch.size)
         stem = self.backbone.forward_stem(x)
         if self.image_net is not None:
             assert self.fusion is not None
             img = self.image_features(batch, state)
-            uvz = batch.derived("pixels", lambda: project_to_pixels(
-                batch.points, batch.K[batch.batch], batch.T_wc[batch.batch]))
+            uvz = batch.pixels()
             stem = self.fusion(
                 stem, img, self.image_net.out_strides[0], uvz[:, :2], batch.batch, inverse
             )

@@ -16,8 +16,6 @@ import torch
 from torch import nn
 
 from online3d.data.preprocess import Batch
-from online3d.geometry.camera import project_to_pixels
-from online3d.geometry.voxel import voxelize_points
 from online3d.models.adapters.online import OnlineAdapters, StreamState
 from online3d.models.image.resnet import normalize_image
 from online3d.models.image.unet import ResNetUNet
@@ -103,9 +101,7 @@ class SemanticSegmenter(nn.Module):
 
     def forward(self, batch: Batch, state: StreamState | None = None) -> SegmenterOutput:
         """One step for B frames (one per stream). ``state`` is updated in place."""
-        vox, pooled, inverse = batch.derived(("voxelize", self.voxel_size), lambda: voxelize_points(
-            batch.points, self.voxel_size, features=batch.colors - 0.5, batch=batch.batch
-        ))
+        vox, pooled, inverse = batch.voxels(self.voxel_size)
         x, origin = make_sparse(pooled, vox[:, 1:], batch=vox[:, 0].long(), batch_size=batch.size)
         stem = self.point_net.forward_stem(x)
         aux = None
@@ -113,8 +109,7 @@ class SemanticSegmenter(nn.Module):
             img, _ = self.image_features(batch, state)
             if self.aux_head is not None:
                 aux = self.aux_head(img)
-            uvz = batch.derived("pixels", lambda: project_to_pixels(
-                batch.points, batch.K[batch.batch], batch.T_wc[batch.batch]))
+            uvz = batch.pixels()
             assert self.fusion is not None
             stem = self.fusion(
                 stem, img, self.image_net.out_stride, uvz[:, :2], batch.batch, inverse
