@@ -15,7 +15,7 @@ first ``--warmup`` steps are not timed. Timing comes from the run's own ``log.js
     .venv/bin/python benchmarks/bench_stage2.py --baseline a3d3ad8
     # -> benchmarks/results/bench_stage2.json, a table on stdout
     .venv/bin/python benchmarks/bench_stage2.py --baseline 8867bee --stage1 \
-        --out benchmarks/results/bench_stage1.json
+        --out benchmarks/results/speed_issue25/train_stage1_8867bee.json
 
 Needs ``data/synth_train`` and, for stage 2, the single-view runs ``runs/{semseg,det}_synth_sv``
 (``online3d export <shipped online run> runs/semseg_synth_sv --single-view --full-precision``
@@ -157,7 +157,6 @@ def main() -> int:
             print(f"{row['config']:44s} {name:22s} {statistics.median(rates):8.3f} {ratio:>18s}")
     atomic_write_json(args.out, {
         "benchmark": "training_speed",
-        "stage": 1 if args.stage1 else 2,
         "baseline_commit": subprocess.run(
             ["git", "-C", str(ROOT), "rev-parse", args.baseline], capture_output=True,
             text=True, check=True).stdout.strip(),

@@ -29,6 +29,7 @@ from render_speed import (  # noqa: E402
     bf16_accuracy,
     speed_commits,
     speed_steps,
+    speed_variants,
     steady_ab,
     training_speed,
 )
@@ -301,13 +302,8 @@ def stage2_speed() -> str:
         "|---|---|---|---|",
     ]
     for row in d["rows"]:
-        for name, rates in row["steps_per_s"].items():
-            sp = row["speedup"].get(name)
-            ratio = (
-                "1" if sp is None else f"**{sp['median']:.2f}x** ({sp['min']:.2f}-{sp['max']:.2f})"
-            )
-            rate = sorted(rates)[len(rates) // 2]
-            lines.append(f"| `{Path(row['config']).stem}` | {name} | {rate:.3f} | {ratio} |")
+        for name, rate, ratio in speed_variants(row):
+            lines.append(f"| `{Path(row['config']).stem}` | {name} | {rate} | {ratio} |")
     return "\n".join(lines)
 
 

@@ -3,10 +3,12 @@ registered in ``render_readme.py``."""
 
 from __future__ import annotations
 
+import json
 import statistics
+from pathlib import Path
 from typing import Any
 
-from render_common import RESULTS, load, pct
+from render_common import RESULTS, ROOT, load, pct
 
 STEADY_AB = [
     ("d95a673", "before", 1),
@@ -125,20 +127,26 @@ def speed_commits() -> str:
 TRAIN_RUNS = ("speed_issue25/train_stage1_8867bee.json", "speed_issue25/train_stage2_8867bee.json")
 
 
+def speed_variants(row: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(variant, median steps per second, speed-up text) of one ``bench_stage2.py`` row."""
+    out = []
+    for variant, rates in row["steps_per_s"].items():
+        sp = row["speedup"].get(variant)
+        ratio = "1" if sp is None else f"**{sp['median']:.2f}x** ({sp['min']:.2f}-{sp['max']:.2f})"
+        out.append((variant, f"{statistics.median(rates):.3f}", ratio))
+    return out
+
+
 def training_speed() -> str:
     """Steps per second of the stage-1 and stage-2 recipes, baseline against this code."""
     lines = ["| stage | config | variant | steps / s | speed-up (range over rounds) |",
              "|---:|---|---|---:|---|"]  # fmt: skip
     for name in TRAIN_RUNS:
-        d = load(name)
-        for row in d["rows"]:
-            for variant, rates in row["steps_per_s"].items():
-                sp = row["speedup"].get(variant)
-                ratio = "1" if sp is None else (
-                    f"**{sp['median']:.2f}x** ({sp['min']:.2f}-{sp['max']:.2f})")
-                cfg = row["config"].split("/")[-1].removesuffix(".json")
-                lines.append(f"| {d['stage']} | `{cfg}` | {variant} | "
-                             f"{statistics.median(rates):.3f} | {ratio} |")  # fmt: skip
+        for row in load(name)["rows"]:
+            stage = json.loads((ROOT / row["config"]).read_text())["train"]["stage"]
+            cfg = Path(row["config"]).stem
+            for variant, rate, ratio in speed_variants(row):
+                lines.append(f"| {stage} | `{cfg}` | {variant} | {rate} | {ratio} |")
     d = load(TRAIN_RUNS[0])
     lines += ["", f"(median of {d['rounds']} rounds of {d['steps']} timed steps after "
               f"{d['warmup']}, {d['threads']} threads; the baseline is "
