@@ -72,9 +72,11 @@ def main() -> int:
         return (batch_statistics(model) if path.endswith(BATCH_STATS) else model), cfg
 
     db.load_detector = load_detector
-    methods = [Method("single-view", args.sv, "sv"),
-               Method("online, running statistics", args.online, "online"),
-               Method("online, batch statistics", args.online + BATCH_STATS, "online")]
+    methods = [Method("FCAF3D-SV (the shipped detector's)", args.sv, "sv"),
+               Method("online, adapter norms on running statistics (as benchmarked)", args.online,
+                      "online"),
+               Method("online, adapter norms on each frame's batch statistics",
+                      args.online + BATCH_STATS, "online")]
     methods += [Method(*spec.split("=", 1), "online") for spec in args.extra]
     pre = PreprocessConfig(num_points=PROTOCOLS["detection"].num_points)
     result = db.run_detection_benchmark(methods, args.data, pre, columns=args.columns,

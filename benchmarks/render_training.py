@@ -183,6 +183,12 @@ def recipe2_semseg() -> str:
                         "whole streams of `data/synth_val12`; MkNet-SV scores 48.4")  # fmt: skip
 
 
+def adapter_norms_detection() -> str:
+    return _score_table("adapter_norms_detection.json", "mAP@0.25", "mAP@0.5",
+                        "whole streams and sequences of 10 keyframes of `data/synth_val12`; "
+                        "the shipped detector and its FCAF3D-SV")  # fmt: skip
+
+
 def rooms120_semseg() -> str:
     return _score_table("rooms120_semseg.json", "mIoU", "mAcc", "whole streams and clips of "
                         "10 keyframes of `data/synth_val12`")  # fmt: skip
