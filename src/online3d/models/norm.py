@@ -40,6 +40,20 @@ def eval_affine(
     return scale, shift if bias is None else shift + bias.double() * scale
 
 
+def fold_conv2d(
+    weight: torch.Tensor,
+    bn: nn.BatchNorm1d | nn.BatchNorm2d,
+    bias: torch.Tensor | None,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A conv2d weight (C_out, C_in, kh, kw) with output ``bias`` and the eval-mode batch
+    norm after it folded together: ``(weight, bias)`` in ``dtype`` on ``device``."""
+    scale, shift = eval_affine(bn, bias)
+    wt = weight.double() * scale[:, None, None, None]
+    return wt.to(device=device, dtype=dtype).contiguous(), shift.to(device=device, dtype=dtype)
+
+
 class FoldedWeights:
     """A cache of inference weights derived from a module's tensors (batch norms folded into
     the layers before them): rebuilt whenever one of those tensors is replaced or written in

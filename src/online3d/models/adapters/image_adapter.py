@@ -22,7 +22,7 @@ from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
-from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, eval_affine
+from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, fold_conv2d
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
 
@@ -101,24 +101,10 @@ class ImageMemoryAdapter(nn.Module):
         sources = [conv1.weight, conv2.weight, *bn_tensors(bn1, bn2)]
 
         def build() -> tuple[torch.Tensor, ...]:
-            return (*_fold_conv2d(conv1.weight, bn1, conv1.bias, dtype, device),
-                    *_fold_conv2d(conv2.weight, bn2, conv2.bias, dtype, device))  # fmt: skip
+            return (*fold_conv2d(conv1.weight, bn1, conv1.bias, dtype, device),
+                    *fold_conv2d(conv2.weight, bn2, conv2.bias, dtype, device))  # fmt: skip
 
         return self._folded.get(sources, dtype, device, build)
-
-
-def _fold_conv2d(
-    weight: torch.Tensor,
-    bn: nn.BatchNorm1d | nn.BatchNorm2d,
-    bias: torch.Tensor | None,
-    dtype: torch.dtype,
-    device: torch.device,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """A conv2d weight (C_out, C_in, kh, kw) with output ``bias`` and the eval-mode batch
-    norm after it folded together: ``(weight, bias)`` in ``dtype`` on ``device``."""
-    scale, shift = eval_affine(bn, bias)
-    wt = weight.double() * scale[:, None, None, None]
-    return wt.to(device=device, dtype=dtype).contiguous(), shift.to(device=device, dtype=dtype)
 
 
 def project_memory(
@@ -248,7 +234,7 @@ class MemoryTo2DAdapter(nn.Module):
         def build() -> tuple[torch.Tensor, ...]:
             # spconv's (C_out, kh, kw, C_in) -> torch's (C_out, C_in, kh, kw)
             return tuple(t for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2))
-                         for t in _fold_conv2d(conv.weight.permute(0, 3, 1, 2), bn, conv.bias,
+                         for t in fold_conv2d(conv.weight.permute(0, 3, 1, 2), bn, conv.bias,
                                                dtype, device))  # fmt: skip
 
         return self._folded.get(sources, dtype, device, build)

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from online3d.models.image.layers import conv1x1, conv3x3, init_weights
+from online3d.models.image.layers import conv1x1, conv3x3, conv_bn, init_weights
+from online3d.models.norm import FoldedWeights
 
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 """Per-channel RGB mean of ImageNet, for images scaled to [0, 1]."""
@@ -81,11 +82,13 @@ class BasicBlock(nn.Module):
         if stride != 1 or in_channels != out:
             self.downsample = nn.Sequential(conv1x1(in_channels, out, stride), nn.BatchNorm2d(out))
         self.out_channels = out
+        self._folded = [FoldedWeights() for _ in range(3)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
-        y = self.relu(self.bn1(self.conv1(x)))
-        y = self.bn2(self.conv2(y))
+        f = self._folded
+        identity = x if self.downsample is None else _shortcut(self.downsample, x, f[2])
+        y = self.relu(conv_bn(self.conv1, self.bn1, x, f[0]))
+        y = conv_bn(self.conv2, self.bn2, y, f[1])
         return self.relu(y + identity)
 
 
@@ -111,13 +114,25 @@ class Bottleneck(nn.Module):
         if stride != 1 or in_channels != out:
             self.downsample = nn.Sequential(conv1x1(in_channels, out, stride), nn.BatchNorm2d(out))
         self.out_channels = out
+        self._folded = [FoldedWeights() for _ in range(4)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        identity = x if self.downsample is None else self.downsample(x)
-        y = self.relu(self.bn1(self.conv1(x)))
-        y = self.relu(self.bn2(self.conv2(y)))
-        y = self.bn3(self.conv3(y))
+        f = self._folded
+        identity = x if self.downsample is None else _shortcut(self.downsample, x, f[3])
+        y = self.relu(conv_bn(self.conv1, self.bn1, x, f[0]))
+        y = self.relu(conv_bn(self.conv2, self.bn2, y, f[1]))
+        y = conv_bn(self.conv3, self.bn3, y, f[2])
         return self.relu(y + identity)
+
+
+def _shortcut(downsample: nn.Module, x: torch.Tensor, cache: FoldedWeights) -> torch.Tensor:
+    """A block's projection shortcut (1x1 conv + BN) through :func:`conv_bn`; any other
+    module as it is."""
+    if (isinstance(downsample, nn.Sequential) and len(downsample) == 2
+            and isinstance(downsample[0], nn.Conv2d)
+            and isinstance(downsample[1], nn.modules.batchnorm._BatchNorm)):  # fmt: skip
+        return conv_bn(downsample[0], downsample[1], x, cache)
+    return downsample(x)
 
 
 class ResNet(nn.Module):
@@ -152,6 +167,7 @@ class ResNet(nn.Module):
         self.in_channels = in_channels
         self.conv1 = nn.Conv2d(in_channels, width, 7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(width)
+        self._folded = FoldedWeights()
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         channels = width
@@ -186,7 +202,7 @@ class ResNet(nn.Module):
                 f"ResNet.encode: expected input (B, {self.in_channels}, H, W), got "
                 f"{tuple(x.shape)}; images (H, W, 3) uint8 go through normalize_image first"
             )
-        stem = self.relu(self.bn1(self.conv1(x)))
+        stem = self.relu(conv_bn(self.conv1, self.bn1, x, self._folded))
         c2 = self.layer1(self.maxpool(stem))
         c3 = self.layer2(c2)
         c4 = self.layer3(c3)
