@@ -213,3 +213,28 @@ def test_initialisation_kaiming_and_bn() -> None:
     expected_std = math.sqrt(2.0 / (128 * 9))
     assert conv.weight.std().item() == pytest.approx(expected_std, rel=0.03)
     assert abs(conv.weight.mean().item()) < 0.05 * expected_std
+
+
+def test_channels_last_max_pool_equals_the_nchw_pool(monkeypatch):
+    """The stem's max pool runs through a channels-last copy on the CPU: the same levels and the
+    same input gradients as the plain NCHW pool, and contiguous levels."""
+    from online3d.models.image import resnet
+
+    torch.manual_seed(0)
+    model = build_resnet(18, width=8)
+    x = torch.randn(2, 3, 45, 61)
+    runs = []
+    for plain in (True, False):
+        if plain:
+            monkeypatch.setattr(resnet, "_max_pool", lambda pool, t: pool(t))
+        else:
+            monkeypatch.undo()
+        xi = x.clone().requires_grad_(True)
+        levels = model.encode(xi)
+        sum(level.square().sum() for level in levels).backward()
+        runs.append((levels, xi.grad))
+    (ref, ref_grad), (got, got_grad) = runs
+    for a, b in zip(got, ref, strict=True):
+        assert a.is_contiguous()
+        assert torch.equal(a, b)
+    torch.testing.assert_close(got_grad, ref_grad, rtol=1e-5, atol=1e-6)

@@ -125,6 +125,15 @@ class Bottleneck(nn.Module):
         return self.relu(y + identity)
 
 
+def _max_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``pool(x)``; on the CPU through a channels-last copy (the same maxima: on this project's
+    2-core CPU PyTorch's NCHW kernel took 1.3 ms for the 16 x 120 x 160 stem of a 320 x 240
+    frame, its NHWC kernel with both copies 0.25 ms)."""
+    if x.device.type != "cpu" or x.dim() != 4:
+        return pool(x)
+    return pool(x.contiguous(memory_format=torch.channels_last)).contiguous()
+
+
 def _shortcut(downsample: nn.Module, x: torch.Tensor, cache: FoldedWeights) -> torch.Tensor:
     """A block's projection shortcut (1x1 conv + BN) through :func:`conv_bn`; any other
     module as it is."""
@@ -203,7 +212,7 @@ class ResNet(nn.Module):
                 f"{tuple(x.shape)}; images (H, W, 3) uint8 go through normalize_image first"
             )
         stem = self.relu(conv_bn(self.conv1, self.bn1, x, self._folded))
-        c2 = self.layer1(self.maxpool(stem))
+        c2 = self.layer1(_max_pool(self.maxpool, stem))
         c3 = self.layer2(c2)
         c4 = self.layer3(c3)
         c5 = self.layer4(c4)
