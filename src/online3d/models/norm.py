@@ -48,10 +48,17 @@ def fold_conv2d(
     device: torch.device,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A conv2d weight (C_out, C_in, kh, kw) with output ``bias`` and the eval-mode batch
-    norm after it folded together: ``(weight, bias)`` in ``dtype`` on ``device``."""
+    norm after it folded together: ``(weight, bias)`` in ``dtype`` on ``device``. A
+    channels-last ``weight`` gives a channels-last folded weight (the perceiver puts the image
+    convolutions' weights in that layout for oneDNN; an NCHW copy ran those layers ~20 %
+    slower), any other a contiguous one."""
     scale, shift = eval_affine(bn, bias)
     wt = weight.double() * scale[:, None, None, None]
-    return wt.to(device=device, dtype=dtype).contiguous(), shift.to(device=device, dtype=dtype)
+    channels_last = (weight.dim() == 4 and not weight.is_contiguous()
+                     and weight.is_contiguous(memory_format=torch.channels_last))  # fmt: skip
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    return (wt.to(device=device, dtype=dtype).contiguous(memory_format=fmt),
+            shift.to(device=device, dtype=dtype))  # fmt: skip
 
 
 class FoldedWeights:

@@ -126,10 +126,11 @@ class Bottleneck(nn.Module):
 
 
 def _max_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``pool(x)``; on the CPU through a channels-last copy (the same maxima: on this project's
-    2-core CPU PyTorch's NCHW kernel took 1.3 ms for the 16 x 120 x 160 stem of a 320 x 240
-    frame, its NHWC kernel with both copies 0.25 ms)."""
-    if x.device.type != "cpu" or x.dim() != 4:
+    """``pool(x)`` in ``x``'s layout; an NCHW CPU input through a channels-last copy (the same
+    maxima: on this project's 2-core CPU PyTorch's NCHW kernel took 1.3 ms for the
+    16 x 120 x 160 stem of a 320 x 240 frame, its NHWC kernel with both copies 0.25 ms). The
+    perceiver's image networks run channels-last already (``perceiver._for_inference``)."""
+    if x.device.type != "cpu" or x.dim() != 4 or not x.is_contiguous():
         return pool(x)
     return pool(x.contiguous(memory_format=torch.channels_last)).contiguous()
 
