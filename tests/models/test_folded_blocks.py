@@ -144,3 +144,34 @@ def test_shared_kernel_maps_equal_fresh_ones(monkeypatch) -> None:
         reference = a(y)
     for p, q in zip(reference, permuted, strict=True):
         assert torch.equal(p.indices, q.indices) and torch.equal(p.features, q.features)
+
+
+def test_shared_kernel_maps_in_training_give_the_same_gradients(monkeypatch) -> None:
+    """A MinkUNet training step (train-mode norms, autograd) with shared kernel maps builds
+    fewer maps (the decoder's stride-1 map is the stem's) and gives bitwise the outputs and
+    parameter gradients of maps built afresh."""
+    from online3d.sparse import cpu_conv
+
+    torch.manual_seed(6)
+    net = MinkUNet(MinkUNetConfig(3, 8, (8, 16, 16, 16), (1, 1, 1, 1), (16, 16, 8, 8),
+                                  (1, 1, 1, 1), 3)).train()  # fmt: skip
+    x = _input(6, n=2500)
+    built = []
+    real = cpu_conv._new_map
+    monkeypatch.setattr(cpu_conv, "_new_map", lambda *args: built.append(1) or real(*args))
+    runs = []
+    for share in (False, True):
+        monkeypatch.setattr(cpu_conv, "SHARE_KERNEL_MAPS", share)
+        cpu_conv.clear_shared_maps()
+        built.clear()
+        net.zero_grad()
+        out = net(x)
+        out.features.square().mean().backward()
+        runs.append((len(built), [out.features.detach()],
+                     [p.grad.clone() for p in net.parameters()]))  # fmt: skip
+    (n_fresh, out_fresh, grad_fresh), (n_shared, out_shared, grad_shared) = runs
+    assert 0 < n_shared < n_fresh
+    for a, b in zip(out_shared, out_fresh, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(grad_shared, grad_fresh, strict=True):
+        assert torch.equal(a, b)

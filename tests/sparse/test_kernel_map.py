@@ -83,6 +83,7 @@ def test_layer_output_and_gradients_equal_with_either_map(monkeypatch):
     results = []
     for flag in (False, True):
         monkeypatch.setattr(cpu_conv, "USE_TORCH_SUBM_MAPS", flag)
+        cpu_conv.clear_shared_maps()  # a map of the other kind must not be reused
         f = torch.randn(len(idx), 5, generator=torch.Generator().manual_seed(5),
                         dtype=torch.float64, requires_grad=True)  # fmt: skip
         layer.zero_grad()
