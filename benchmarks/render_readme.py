@@ -32,6 +32,7 @@ from render_speed import (  # noqa: E402
     speed_variants,
     steady_ab,
     training_speed,
+    training_speed_now,
 )
 from render_training import (  # noqa: E402
     ablations_sv120ft,
@@ -497,6 +498,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "speed_commits": speed_commits,
     "speed_steps": speed_steps,
     "training_speed": training_speed,
+    "training_speed_now": training_speed_now,
     "bf16_accuracy": bf16_accuracy,
     "sensor_shift": sensor_shift,
     "curve_inst_sv": curve_inst_sv,

@@ -88,6 +88,8 @@ SPEED_RUNS = (
     ("speed_issue25/commits_8867bee_run1.json", "1241afd"),
     ("speed_issue25/commits_8867bee_run2.json", "1241afd"),
     ("speed_issue25/commits_8867bee_run3.json", "9c6573c"),
+    ("speed_issue25/commits_8867bee_run4.json", "11dbd02"),
+    ("speed_issue25/commits_8867bee_run5.json", "11dbd02"),
 )
 """``bench_commits.py`` runs against 8867bee (the commit before issue 25's first speed change),
 in the order they ran, with the commit whose code (``src/``) was measured."""
@@ -137,22 +139,32 @@ def speed_variants(row: dict[str, Any]) -> list[tuple[str, str, str]]:
     return out
 
 
-def training_speed() -> str:
+def training_speed(runs: tuple[str, ...] = TRAIN_RUNS) -> str:
     """Steps per second of the stage-1 and stage-2 recipes, baseline against this code."""
     lines = ["| stage | config | variant | steps / s | speed-up (range over rounds) |",
              "|---:|---|---|---:|---|"]  # fmt: skip
-    for name in TRAIN_RUNS:
+    for name in runs:
         for row in load(name)["rows"]:
             stage = json.loads((ROOT / row["config"]).read_text())["train"]["stage"]
             cfg = Path(row["config"]).stem
             for variant, rate, ratio in speed_variants(row):
                 lines.append(f"| {stage} | `{cfg}` | {variant} | {rate} | {ratio} |")
-    d = load(TRAIN_RUNS[0])
+    d = load(runs[0])
+    code = d["provenance"]["git"]["commit"][:7]
     lines += ["", f"(median of {d['rounds']} rounds of {d['steps']} timed steps after "
               f"{d['warmup']}, {d['threads']} threads; the baseline is "
-              f"`{d['baseline_commit'][:7]}`, run alternately with this code; "
-              "`benchmarks/results/speed_issue25/train_*.json`)"]
+              f"`{d['baseline_commit'][:7]}`, run alternately with this code (`{code}`); "
+              f"`benchmarks/results/{'`, `'.join(runs)}`)"]  # fmt: skip
     return "\n".join(lines)
+
+
+TRAIN_RUNS_NOW = ("speed_issue25/train_stage1_8867bee_dec22b.json",
+                  "speed_issue25/train_stage2_8867bee_dec22b.json")  # fmt: skip
+"""The same measurement at 11dbd02 (folded image norms, kernel maps shared in training)."""
+
+
+def training_speed_now() -> str:
+    return training_speed(TRAIN_RUNS_NOW)
 
 
 SPEED_STEPS = (
@@ -161,9 +173,13 @@ SPEED_STEPS = (
     ("step2_keyindex_fold_vs_cd386f1",
      "+ the scene's hash index, folded batch norms (became 1c6dde5)"),
     ("step3_shared_maps_vs_1c6dde5", "+ shared kernel maps (became 1241afd)"),
+    ("step4_image_folds_train_maps_vs_eaab3f7",
+     "+ folded image norms, the stem pool, maps shared in training (11dbd02)"),
 )
 """One ``bench_commits.py`` run per change, each against the commit before it; steps 1-3 ran
-from the working tree that was then committed unchanged (their provenance says dirty)."""
+from the working tree that was then committed unchanged (their provenance says dirty); step 4
+from a clean worktree of 11dbd02 against eaab3f7 (the shared voxelisation of 9c6573c and the
+reviews in between are in its baseline)."""
 
 
 def speed_steps() -> str:
