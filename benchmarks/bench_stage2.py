@@ -2,7 +2,8 @@
 
 For each config (stage 2: the semantic and detection adapter recipes, by default; with
 ``--stage1`` the single-view recipes ``semseg_synth_sv`` and ``det_synth_sv``, their 2D
-pre-training phase left out, so the main phase is what is timed) it
+pre-training phase left out, so the main phase is what is timed; with ``--stage0`` the
+offline, point-only recipes ``semseg_synth_offline`` and ``det_synth_offline``) it
 trains a few steps with the baseline commit's code (checked out into a temporary git
 worktree), with this checkout's code in one process, and with this checkout's code under
 ``torchrun`` in ``--procs`` processes that share the same threads (each takes its share of
@@ -16,6 +17,8 @@ first ``--warmup`` steps are not timed. Timing comes from the run's own ``log.js
     # -> benchmarks/results/bench_stage2.json, a table on stdout
     .venv/bin/python benchmarks/bench_stage2.py --baseline 8867bee --stage1 \
         --out benchmarks/results/speed_issue25/train_stage1_8867bee.json
+    .venv/bin/python benchmarks/bench_stage2.py --baseline 8867bee --stage0 \
+        --out benchmarks/results/speed_issue25/train_stage0_8867bee.json
 
 Needs ``data/synth_train`` and, for stage 2, the single-view runs ``runs/{semseg,det}_synth_sv``
 (``online3d export <shipped online run> runs/semseg_synth_sv --single-view --full-precision``
@@ -45,6 +48,7 @@ CONFIGS = (
     "configs/det_synth_online_adapters_long.json",
 )
 STAGE1_CONFIGS = ("configs/semseg_synth_sv.json", "configs/det_synth_sv.json")
+STAGE0_CONFIGS = ("configs/semseg_synth_offline.json", "configs/det_synth_offline.json")
 
 RUNNER = r"""
 import sys
@@ -102,8 +106,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", default="a3d3ad8", help="commit whose code is the baseline")
     ap.add_argument("--configs", nargs="+", default=None,
-                    help="configs to time (default: the stage-2 recipes, or --stage1's)")
-    ap.add_argument("--stage1", action="store_true", help="the single-view recipes")
+                    help="configs to time (default: the stage-2 recipes, or --stage1's / "
+                         "--stage0's)")  # fmt: skip
+    stage = ap.add_mutually_exclusive_group()
+    stage.add_argument("--stage1", action="store_true", help="the single-view recipes")
+    stage.add_argument("--stage0", action="store_true", help="the offline (point-only) recipes")
     ap.add_argument("--steps", type=int, default=8, help="timed steps per run")
     ap.add_argument("--warmup", type=int, default=2, help="untimed first steps per run")
     ap.add_argument("--rounds", type=int, default=3, help="baseline / current pairs per config")
@@ -113,7 +120,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_stage2.json")
     args = ap.parse_args()
     if args.configs is None:
-        args.configs = list(STAGE1_CONFIGS if args.stage1 else CONFIGS)
+        args.configs = list(STAGE1_CONFIGS if args.stage1
+                            else STAGE0_CONFIGS if args.stage0 else CONFIGS)  # fmt: skip
     work = Path(tempfile.mkdtemp(prefix="online3d-stage2-"))
     base_tree = work / "baseline"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet",
