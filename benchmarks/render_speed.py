@@ -151,16 +151,21 @@ def training_speed(runs: tuple[str, ...] = TRAIN_RUNS) -> str:
                 lines.append(f"| {stage} | `{cfg}` | {variant} | {rate} | {ratio} |")
     d = load(runs[0])
     code = d["provenance"]["git"]["commit"][:7]
-    lines += ["", f"(median of {d['rounds']} rounds of {d['steps']} timed steps after "
+    counts = sorted({load(name)["rounds"] for name in runs})
+    rounds = (str(counts[0]) if len(counts) == 1
+              else " / ".join(str(load(name)["rounds"]) for name in runs) + " (by file)")
+    lines += ["", f"(median of {rounds} rounds of {d['steps']} timed steps after "
               f"{d['warmup']}, {d['threads']} threads; the baseline is "
               f"`{d['baseline_commit'][:7]}`, run alternately with this code (`{code}`); "
               f"`benchmarks/results/{'`, `'.join(runs)}`)"]  # fmt: skip
     return "\n".join(lines)
 
 
-TRAIN_RUNS_NOW = ("speed_issue25/train_stage1_8867bee_dec22b.json",
+TRAIN_RUNS_NOW = ("speed_issue25/train_stage0_8867bee_dec22b.json",
+                  "speed_issue25/train_stage1_8867bee_dec22b.json",
                   "speed_issue25/train_stage2_8867bee_dec22b.json")  # fmt: skip
-"""The same measurement at 11dbd02 (folded image norms, kernel maps shared in training)."""
+"""The same measurement at 11dbd02 (folded image norms, kernel maps shared in training), and
+stage 0 (the offline recipes, ``--stage0``, 2 rounds) at 0619bd3, whose ``src/`` is 11dbd02's."""
 
 
 def training_speed_now() -> str:
