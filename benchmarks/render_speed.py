@@ -150,7 +150,8 @@ def training_speed(runs: tuple[str, ...] = TRAIN_RUNS) -> str:
             for variant, rate, ratio in speed_variants(row):
                 lines.append(f"| {stage} | `{cfg}` | {variant} | {rate} | {ratio} |")
     d = load(runs[0])
-    code = d["provenance"]["git"]["commit"][:7]
+    code = " / ".join(dict.fromkeys(load(name)["provenance"]["git"]["commit"][:7]
+                                    for name in runs))  # fmt: skip
     counts = sorted({load(name)["rounds"] for name in runs})
     rounds = (str(counts[0]) if len(counts) == 1
               else " / ".join(str(load(name)["rounds"]) for name in runs) + " (by file)")
