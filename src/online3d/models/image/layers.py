@@ -17,8 +17,9 @@ from online3d.models.norm import FoldedWeights, bn_tensors, fold_conv2d
 
 FOLD_BATCH_NORMS = True
 """True (default): :func:`conv_bn` folds an eval-mode batch norm whose pair does not train
-into its convolution (on this project's 2-core CPU the two image networks of a perceiver ran
-2.4 ms a frame faster, 11.8 -> 10.4 and 7.3 -> 6.4 ms). False: always the two layers."""
+into its convolution (on this project's 2-core CPU, with the perceiver's channels-last weights,
+its two image networks ran 10.4-11.7 -> 10.1 ms and 6.6-7.5 -> 6.3 ms a frame, the
+single-view step 1.02x faster in an interleaved A/B). False: always the two layers."""
 
 
 def conv3x3(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
