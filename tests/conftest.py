@@ -41,3 +41,22 @@ def kth_candidate_score(detector: Detector, frame: Frame, pre: PreprocessConfig,
 def top_candidate_score() -> Callable[..., float]:
     """:func:`kth_candidate_score`, for test modules."""
     return kth_candidate_score
+
+
+def randomise_batch_norms_2d(module: torch.nn.Module, gen: torch.Generator) -> None:
+    """Give every BatchNorm2d of ``module`` non-trivial affine parameters and running
+    statistics (so that a folded or hand-written norm differs from the identity)."""
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            with torch.no_grad():
+                m.weight.copy_(torch.rand(n, generator=gen) + 0.5)
+                m.bias.copy_(torch.randn(n, generator=gen) * 0.1)
+                m.running_mean.copy_(torch.randn(n, generator=gen) * 0.1)
+                m.running_var.copy_(torch.rand(n, generator=gen) + 0.5)
+
+
+@pytest.fixture(scope="session")
+def randomise_bn() -> Callable[[torch.nn.Module, torch.Generator], None]:
+    """:func:`randomise_batch_norms_2d`, for test modules."""
+    return randomise_batch_norms_2d

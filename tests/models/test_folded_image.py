@@ -12,18 +12,6 @@ from online3d.models.image.resnet import build_resnet
 from online3d.models.image.unet import build_resnet_unet
 
 
-def _randomise_bn(module: torch.nn.Module, seed: int = 0) -> None:
-    gen = torch.Generator().manual_seed(seed)
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            n = m.num_features
-            with torch.no_grad():
-                m.weight.copy_(torch.rand(n, generator=gen) + 0.5)
-                m.bias.copy_(torch.randn(n, generator=gen) * 0.2)
-                m.running_mean.copy_(torch.randn(n, generator=gen) * 0.2)
-                m.running_var.copy_(torch.rand(n, generator=gen) + 0.5)
-
-
 def _outputs(model: torch.nn.Module, x: torch.Tensor) -> list[torch.Tensor]:
     out = model(x)
     return list(out) if isinstance(out, list | tuple) else [out]
@@ -66,10 +54,10 @@ def _counting_batch_norms(monkeypatch) -> list[int]:
     ],
     ids=["resnet18", "resnet50", "unet", "fpn"],
 )
-def test_folded_inference_equals_the_layers(build, monkeypatch):
+def test_folded_inference_equals_the_layers(build, monkeypatch, randomise_bn):
     torch.manual_seed(0)
     model = build().eval()
-    _randomise_bn(model)
+    randomise_bn(model, torch.Generator().manual_seed(0))
     x = torch.randn(2, 3, 64, 80)
     calls = _counting_batch_norms(monkeypatch)
     with torch.no_grad():
@@ -81,9 +69,9 @@ def test_folded_inference_equals_the_layers(build, monkeypatch):
         _close(a, b)
 
 
-def test_fold_follows_a_statistic_changed_in_place(monkeypatch):
+def test_fold_follows_a_statistic_changed_in_place(monkeypatch, randomise_bn):
     model = build_resnet(18, width=8).eval()
-    _randomise_bn(model)
+    randomise_bn(model, torch.Generator().manual_seed(0))
     x = torch.randn(1, 3, 32, 32)
     with torch.no_grad():
         before = _outputs(model, x)
@@ -95,11 +83,11 @@ def test_fold_follows_a_statistic_changed_in_place(monkeypatch):
         _close(a, b)
 
 
-def test_frozen_model_folds_in_training_and_passes_input_gradients(monkeypatch):
+def test_frozen_model_folds_in_training_and_passes_input_gradients(monkeypatch, randomise_bn):
     """A frozen image model (eval, no parameter gradients) folds under autograd, and the
     gradient reaching its input is the unfolded one."""
     model = build_resnet_unet(18, width=8, out_channels=16).eval().requires_grad_(False)
-    _randomise_bn(model)
+    randomise_bn(model, torch.Generator().manual_seed(0))
     x = torch.randn(1, 3, 48, 64)
     grads = []
     for fold in (False, True):
@@ -112,11 +100,11 @@ def test_frozen_model_folds_in_training_and_passes_input_gradients(monkeypatch):
     _close(grads[1], grads[0])
 
 
-def test_no_fold_where_the_pair_trains(monkeypatch):
+def test_no_fold_where_the_pair_trains(monkeypatch, randomise_bn):
     """Train-mode norms update their statistics; eval-mode norms with trainable weights get
     their gradients: neither is folded."""
     model = build_resnet(18, width=8)
-    _randomise_bn(model)
+    randomise_bn(model, torch.Generator().manual_seed(0))
     x = torch.randn(2, 3, 32, 32)
     mean = model.bn1.running_mean.clone()
     model.train()

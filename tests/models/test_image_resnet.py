@@ -22,18 +22,6 @@ from online3d.models.image.resnet import (
 )
 
 
-def _randomise_bn(module: torch.nn.Module, gen: torch.Generator) -> None:
-    """Give every BatchNorm non-trivial affine parameters and running statistics."""
-    for m in module.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            n = m.num_features
-            with torch.no_grad():
-                m.weight.copy_(torch.rand(n, generator=gen) + 0.5)
-                m.bias.copy_(torch.randn(n, generator=gen) * 0.1)
-                m.running_mean.copy_(torch.randn(n, generator=gen) * 0.1)
-                m.running_var.copy_(torch.rand(n, generator=gen) + 0.5)
-
-
 def _bn(x: torch.Tensor, bn: torch.nn.BatchNorm2d) -> torch.Tensor:
     """Eval-mode batch norm written out by hand."""
     shape = (1, -1, 1, 1)
@@ -77,10 +65,10 @@ def test_normalize_image_batch_numpy_and_errors() -> None:
 
 
 @pytest.mark.parametrize("stride,cin,planes", [(1, 8, 8), (2, 8, 16), (1, 4, 8)])
-def test_basic_block_matches_reference(stride: int, cin: int, planes: int) -> None:
+def test_basic_block_matches_reference(stride: int, cin: int, planes: int, randomise_bn) -> None:
     gen = torch.Generator().manual_seed(1)
     blk = BasicBlock(cin, planes, stride)
-    _randomise_bn(blk, gen)
+    randomise_bn(blk, gen)
     blk.eval()
     x = torch.randn(2, cin, 9, 11, generator=gen)
     y = blk(x)
@@ -96,10 +84,10 @@ def test_basic_block_matches_reference(stride: int, cin: int, planes: int) -> No
 
 
 @pytest.mark.parametrize("stride,cin,planes", [(1, 16, 4), (2, 8, 4), (1, 4, 4)])
-def test_bottleneck_matches_reference(stride: int, cin: int, planes: int) -> None:
+def test_bottleneck_matches_reference(stride: int, cin: int, planes: int, randomise_bn) -> None:
     gen = torch.Generator().manual_seed(2)
     blk = Bottleneck(cin, planes, stride)
-    _randomise_bn(blk, gen)
+    randomise_bn(blk, gen)
     blk.eval()
     x = torch.randn(2, cin, 10, 7, generator=gen)
     y = blk(x)
