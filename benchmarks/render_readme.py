@@ -37,6 +37,7 @@ from render_speed import (  # noqa: E402
 from render_training import (  # noqa: E402
     ablations_sv120ft,
     adapter_norms_detection,
+    clip16_detection,
     curve_det_offline120,
     curve_det_stage2_sv6000,
     curve_det_sv,
@@ -508,6 +509,7 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "trainset_semseg": trainset_semseg,
     "recipe2_semseg": recipe2_semseg,
     "adapter_norms_detection": adapter_norms_detection,
+    "clip16_detection": clip16_detection,
     "sensor_profiles": sensor_profiles,
     "budget_detection": budget_detection,
     "budget_semseg": budget_semseg,

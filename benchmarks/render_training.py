@@ -189,6 +189,18 @@ def adapter_norms_detection() -> str:
                         "the shipped detector and its FCAF3D-SV")  # fmt: skip
 
 
+def clip16_detection() -> str:
+    """The 16-keyframe-clip recipe beside the shipped detector's scores (read from
+    ``adapter_norms_detection.json``, the same columns and data)."""
+    ship = load("adapter_norms_detection.json")["results"][
+        "online, adapter norms on running statistics (as benchmarked)"]
+    cells = " and ".join(f"{pct(ship[c]['mAP@0.25'])} / {pct(ship[c]['mAP@0.5'])} (`{c}`)"
+                         for c in load("clip16_detection.json")["columns"])  # fmt: skip
+    return _score_table("clip16_detection.json", "mAP@0.25", "mAP@0.5",
+                        "whole streams and sequences of 10 keyframes of `data/synth_val12`; "
+                        f"the shipped 8-keyframe recipe scores {cells}")
+
+
 def rooms120_semseg() -> str:
     return _score_table("rooms120_semseg.json", "mIoU", "mAcc", "whole streams and clips of "
                         "10 keyframes of `data/synth_val12`")  # fmt: skip
