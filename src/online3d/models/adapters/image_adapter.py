@@ -22,6 +22,7 @@ from torch import nn
 
 from online3d.geometry.camera import project_to_pixels
 from online3d.models.adapters.memory import PointMemory
+from online3d.models.image.layers import conv_bn
 from online3d.models.norm import FoldedWeights, RowBatchNorm1d, bn_tensors, fold_conv2d
 from online3d.sparse import SparseConvTensor, SubMConv2d
 
@@ -57,7 +58,7 @@ class ImageMemoryAdapter(nn.Module):
         convolutions with their batch norms folded in (cached until a weight or statistic
         changes): the same outputs within 1e-5, two fewer passes over the maps. False: the
         layers as in training."""
-        self._folded = FoldedWeights()
+        self._folded = (FoldedWeights(), FoldedWeights())
         self.zero_init()
 
     def zero_init(self) -> None:
@@ -89,22 +90,13 @@ class ImageMemoryAdapter(nn.Module):
         return x + self.r2(self._body(y)), new_cache
 
     def _body(self, y: torch.Tensor) -> torch.Tensor:
+        """The body as its layers in training (or with ``fold_eval`` False); in inference its
+        two conv-BN pairs folded by :func:`~online3d.models.image.layers.conv_bn`."""
         if not self.fold_eval or self.training or torch.is_grad_enabled():
             return self.body(y)
-        w1, b1, w2, b2 = self.folded(y.dtype, y.device)
-        return F.conv2d(F.conv2d(y, w1, b1, padding=1).relu_(), w2, b2, padding=1)
-
-    def folded(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
-        """``(w1, b1, w2, b2)``: the body's 3x3 convolutions with their batch norms folded in
-        (conv2d layout); cached until one of their tensors changes."""
-        conv1, bn1, _, conv2, bn2 = self.body
-        sources = [conv1.weight, conv2.weight, *bn_tensors(bn1, bn2)]
-
-        def build() -> tuple[torch.Tensor, ...]:
-            return (*fold_conv2d(conv1.weight, bn1, conv1.bias, dtype, device),
-                    *fold_conv2d(conv2.weight, bn2, conv2.bias, dtype, device))  # fmt: skip
-
-        return self._folded.get(sources, dtype, device, build)
+        conv1, bn1, relu, conv2, bn2 = self.body
+        y = relu(conv_bn(conv1, bn1, y, self._folded[0]))
+        return conv_bn(conv2, bn2, y, self._folded[1])
 
 
 def project_memory(
